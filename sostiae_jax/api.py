@@ -1,0 +1,575 @@
+"""The front door: :func:`tune` for one case, :func:`tune_batch` and :func:`tune_cases` for many.
+
+This is the user layer. It validates every argument once, in plain Python, converts plants and
+specs to arrays, runs the jitted core (:mod:`sostiae_jax.optimize`) on padded, fixed-shape
+batches, checks stability on the host and builds :class:`~sostiae_jax.result.TuneResult` objects.
+
+Pipeline per batch: search on a coarse grid from every start -> per case, the best candidate
+whose closed loop is stable -> polish on the reporting grid -> figures on the reporting grid.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import control
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import plant as plant_module
+from .grid import Grid, reporting_grid, search_grid
+from .optimize import CaseArrays, objective_values, search, simulate_batch
+from .plant import Plant, PlantLike, as_plant
+from .result import BatchResult, Status, TuneResult
+from .simulate import LoopArrays, closed_loop_rows, trapezoid_weights
+from .structures import derivative_mode, validate_structure
+from .target import resample_target, target_response
+
+__all__ = ["Case", "TuneOptions", "make_case", "tune", "tune_batch", "tune_cases", "gain_scale"]
+
+#: Default cap on the normalised gains (see :func:`gain_scale`): Kp <= 100 kappa,
+#: Ki <= 100 kappa/Ts, Kd <= 100 kappa Ts.
+DEFAULT_UPPER_THETA = 100.0
+#: Order of the Pade stand-in of a dead time, used for the pole check only (the response itself is
+#: simulated with the exact delay).
+PADE_ORDER = 8
+
+
+@dataclass(frozen=True)
+class TuneOptions:
+    """Search settings shared by every case of a call (all have sensible defaults).
+
+    Attributes:
+      starts: starting points per case; the first is the paper's zero start, the rest are drawn
+        log-uniformly in [0.05, 5] (normalised gains) from ``seed``.
+      iterations: projected Adam steps on the search grid.
+      learning_rate: peak Adam step in normalised units (cosine decay to 1 %).
+      search_steps: steps of the coarse search grid over the horizon.
+      polish_iterations: Adam steps on the reporting grid from the selected point (0 disables).
+      polish_learning_rate: peak step of the polish.
+      seed: seed of the random starts; the same seed gives the same results.
+      chunk_size: cases per compiled batch (bounds memory).
+    """
+
+    starts: int = 8
+    iterations: int = 200
+    learning_rate: float = 0.1
+    search_steps: int = 500
+    polish_iterations: int = 100
+    polish_learning_rate: float = 0.01
+    seed: int = 0
+    chunk_size: int = 256
+
+    def __post_init__(self) -> None:
+        for name in ("starts", "iterations", "search_steps", "chunk_size"):
+            value = getattr(self, name)
+            if not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"{name}={value!r}: must be a positive integer")
+        if not isinstance(self.polish_iterations, int | np.integer) or self.polish_iterations < 0:
+            raise ValueError(f"polish_iterations={self.polish_iterations!r}: must be an int >= 0")
+        for name in ("learning_rate", "polish_learning_rate"):
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"{name}={value!r}: must be a positive number")
+        if not isinstance(self.seed, int | np.integer):
+            raise ValueError(f"seed={self.seed!r}: must be an integer")
+
+
+@dataclass(frozen=True)
+class Case:
+    """One validated tuning problem: a plant, a structure and a target.
+
+    ``target`` is ``None`` for the eq. (3) second-order target from ``ts`` and ``po``, or a
+    ``(t, y)`` pair of arrays (the paper's time-series path; the horizon is then ``t[-1]``).
+    """
+
+    plant: Plant
+    structure: str
+    tf: float
+    ts: float
+    po: float
+    target: tuple[np.ndarray, np.ndarray] | None = None
+    lower: tuple[float, float, float] | None = None
+    upper: tuple[float, float, float] | None = None
+    name: str = ""
+
+    @property
+    def horizon(self) -> float:
+        """Simulation horizon in seconds: ``5 Ts`` (section 3.2), or the target's last time."""
+        if self.target is not None:
+            return float(self.target[0][-1])
+        return 5.0 * self.ts
+
+
+def _bounds(value: Any, name: str) -> tuple[float, float, float] | None:
+    if value is None:
+        return None
+    try:
+        array = np.asarray(value, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: give three numbers (Kp, Ki, Kd)") from None
+    if array.size != 3 or not np.all(np.isfinite(array)):
+        raise ValueError(f"{name}: give three finite numbers (Kp, Ki, Kd), e.g. {name}=(0, 0, 0)")
+    return (float(array[0]), float(array[1]), float(array[2]))
+
+
+def make_case(
+    plant: PlantLike,
+    ts: float | None = None,
+    po: float | None = None,
+    structure: str = "PID",
+    *,
+    tf: float | None = None,
+    delay: float | None = None,
+    target: tuple[Any, Any] | None = None,
+    lower: Any = None,
+    upper: Any = None,
+    name: str = "",
+) -> Case:
+    """Validate one case (see :func:`tune` for the arguments); raises a one-line ``ValueError``."""
+    plant_obj = as_plant(plant, delay=delay, name=name)
+    structure, tf_value = validate_structure(structure, plant_obj, tf)
+    target_arrays = None
+    if target is not None:
+        try:
+            t_target, y_target = target
+        except (TypeError, ValueError):
+            raise ValueError("target: pass a (t, y) pair of arrays") from None
+        t_arr = np.asarray(t_target, dtype=np.float64).ravel()
+        y_arr = np.asarray(y_target, dtype=np.float64).ravel()
+        resample_target(t_arr, y_arr, t_arr[-1:] if t_arr.size else t_arr)  # validates
+        if t_arr[0] > 0.0 or t_arr[-1] <= 0.0:
+            raise ValueError("target: time samples must start at t <= 0 and end after t = 0")
+        target_arrays = (t_arr, y_arr)
+        ts_value = float(t_arr[-1]) / 5.0 if ts is None else _positive(ts, "ts")
+        po_value = 0.0 if po is None else float(po)
+    else:
+        if ts is None or po is None:
+            raise ValueError("ts, po: give a settling time and an overshoot, or a target=(t, y)")
+        ts_value = _positive(ts, "ts")
+        po_value = _percent(po)
+    lower_b = _bounds(lower, "lower")
+    upper_b = _bounds(upper, "upper")
+    if lower_b is not None and upper_b is not None and any(
+        lo > up for lo, up in zip(lower_b, upper_b, strict=True)
+    ):
+        raise ValueError("lower, upper: every lower bound must be <= its upper bound")
+    return Case(plant_obj, structure, tf_value, ts_value, po_value, target_arrays, lower_b,
+                upper_b, name or plant_obj.name)
+
+
+def _positive(value: Any, name: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={value!r}: must be a positive number of seconds") from None
+    if not math.isfinite(number) or number <= 0.0:
+        raise ValueError(f"{name}={value!r}: must be a positive number of seconds")
+    return number
+
+
+def _percent(value: Any) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"po={value!r}: percent overshoot must be a number in [0, 100)") from None
+    if not math.isfinite(number) or number < 0.0 or number >= 100.0:
+        raise ValueError(f"po={value!r}: percent overshoot must lie in [0, 100), e.g. po=5")
+    return number
+
+
+def gain_scale(plant: Plant, ts: float) -> np.ndarray:
+    """Scales ``(kappa, kappa/tau, kappa tau)`` from normalised to absolute gains.
+
+    ``tau = ts`` and ``kappa = 1/|G(j/tau)|`` (exact dead time). These follow the paper's scaling
+    symmetries (time scaling by ``a``: Ki / a, Kd * a; gain scaling by K: all gains / K), so that
+    optimal normalised gains are of order one for every plant.
+    """
+    magnitude = float(abs(plant.frequency_response(np.array([1.0 / ts]))[0]))
+    kappa = 1.0 / magnitude if math.isfinite(magnitude) and magnitude > 1e-300 else 1.0
+    if not math.isfinite(kappa) or kappa <= 0.0:
+        kappa = 1.0
+    return np.array([kappa, kappa / ts, kappa * ts])
+
+
+@dataclass
+class _Prepared:
+    case: Case
+    scale: np.ndarray
+    lower: np.ndarray  # theta units
+    upper: np.ndarray
+    search: Grid
+    report: Grid
+    stand_in: tuple[np.ndarray, np.ndarray, np.ndarray, float] = field(repr=False)
+
+
+def _pade_stand_in(plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    if plant.delay == 0.0:
+        return plant.a, plant.b, plant.c, plant.d
+    num, den = control.pade(plant.delay, PADE_ORDER)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ad, bd, cd, dd = plant_module._realise(np.asarray(num), np.asarray(den))
+    n, k = plant.order, ad.shape[0]
+    a = np.zeros((n + k, n + k))
+    a[:n, :n] = plant.a
+    a[:n, n:] = np.outer(plant.b, cd)
+    a[n:, n:] = ad
+    b = np.concatenate([plant.b * dd, bd])
+    c = np.concatenate([plant.c, plant.d * cd])
+    return a, b, c, plant.d * dd
+
+
+def _prepare(case: Case, options: TuneOptions) -> _Prepared:
+    scale = gain_scale(case.plant, case.ts)
+    lower = np.zeros(3) if case.lower is None else np.asarray(case.lower) / scale
+    upper = np.full(3, DEFAULT_UPPER_THETA) if case.upper is None else np.asarray(case.upper) / scale
+    if case.structure == "PI":
+        lower[2] = upper[2] = 0.0
+    if np.any(lower > upper):
+        raise ValueError("lower, upper: every lower bound must be <= its upper bound")
+    report = reporting_grid(case.horizon, case.plant.delay)
+    searching = search_grid(case.horizon, options.search_steps, case.plant.delay)
+    return _Prepared(case, scale, lower, upper, searching, report, _pade_stand_in(case.plant))
+
+
+def _bucket(value: int, step: int) -> int:
+    return max(step, int(math.ceil(value / step)) * step)
+
+
+def _pow2(value: int) -> int:
+    return 1 << max(0, int(math.ceil(math.log2(max(1, value)))))
+
+
+def _pad_matrix(a: np.ndarray, b: np.ndarray, c: np.ndarray, n: int):
+    k = a.shape[0]
+    a_pad = -np.eye(n)
+    a_pad[:k, :k] = a
+    b_pad = np.zeros(n)
+    b_pad[:k] = b
+    c_pad = np.zeros(n)
+    c_pad[:k] = c
+    return a_pad, b_pad, c_pad
+
+
+def _loop_arrays(items: Sequence[_Prepared], grid_of: Callable[[_Prepared], Grid], n: int,
+                 stand_in: bool = False) -> LoopArrays:
+    rows = []
+    for item in items:
+        if stand_in:
+            a, b, c, d = item.stand_in
+        else:
+            a, b, c, d = item.case.plant.a, item.case.plant.b, item.case.plant.c, item.case.plant.d
+        rows.append(_pad_matrix(a, b, c, n) + (d,))
+    mode = np.array([derivative_mode(item.case.structure) for item in items])
+    grids = [grid_of(item) for item in items]
+    return LoopArrays(
+        a=jnp.asarray(np.stack([r[0] for r in rows])),
+        b=jnp.asarray(np.stack([r[1] for r in rows])),
+        c=jnp.asarray(np.stack([r[2] for r in rows])),
+        d=jnp.asarray(np.array([r[3] for r in rows], dtype=np.float64)),
+        ideal=jnp.asarray((mode == 1).astype(np.float64)),
+        filtered=jnp.asarray((mode == 2).astype(np.float64)),
+        tf=jnp.asarray(np.array([item.case.tf if item.case.tf > 0 else 1.0 for item in items])),
+        h=jnp.asarray(np.array([g.dt for g in grids])),
+        delay_steps=jnp.asarray(np.array([0 if stand_in else g.delay_steps for g in grids],
+                                         dtype=np.int32)),
+    )
+
+
+def _target_on(case: Case, grid: Grid, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(grid.n_steps + 1) * grid.dt
+    if case.target is None:
+        y = target_response(t, case.ts, case.po)
+    else:
+        y = resample_target(case.target[0], case.target[1], t)
+    padded = np.zeros(n_steps + 1)
+    padded[: grid.n_steps + 1] = y
+    weights = np.asarray(trapezoid_weights(grid.dt, grid.n_steps, n_steps))
+    return padded, weights
+
+
+def _case_arrays(items, grid_of, n_plant, n_steps) -> CaseArrays:
+    loop = _loop_arrays(items, grid_of, n_plant)
+    targets, weights = zip(*[_target_on(item.case, grid_of(item), n_steps) for item in items],
+                           strict=True)
+    scale = np.stack([item.scale for item in items])
+    return CaseArrays(loop, jnp.asarray(np.stack(targets)), jnp.asarray(np.stack(weights)),
+                      jnp.asarray(scale))
+
+
+@jax.jit
+def _closed_loop_matrices(loop: LoopArrays, gains: jax.Array) -> jax.Array:
+    """Closed-loop A matrices for gains ``(B, K, 3)`` -> ``(B, K, n+2, n+2)``."""
+
+    def one(single_loop, g):
+        m, x0, _ = closed_loop_rows(single_loop, g)
+        ns = x0.shape[0]
+        return m[:ns, :ns]
+
+    return jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, 0))(loop, gains)
+
+
+def _start_points(options: TuneOptions) -> np.ndarray:
+    rng = np.random.default_rng(options.seed)
+    starts = np.exp(rng.uniform(np.log(0.05), np.log(5.0), size=(options.starts, 3)))
+    starts[0] = 0.0
+    return starts
+
+
+def _max_real(matrices: np.ndarray) -> np.ndarray:
+    eig = np.linalg.eigvals(matrices)
+    return np.max(eig.real, axis=-1)
+
+
+def _run_chunk(items: list[_Prepared], options: TuneOptions) -> list[TuneResult]:
+    real = len(items)
+    size = min(_pow2(real), _pow2(options.chunk_size))
+    size = max(size, real)
+    padded = items + [items[0]] * (size - real)
+    use_delay = items[0].case.plant.delay > 0.0
+    n_plant = _bucket(max(item.case.plant.order for item in padded), 4)
+    n_stand_in = _bucket(max(item.stand_in[0].shape[0] for item in padded), 4)
+    n_search = _bucket(max(item.search.n_steps for item in padded), 64)
+    n_report = _bucket(max(item.report.n_steps for item in padded), 256)
+    ring = _pow2(max(item.report.delay_steps for item in padded) + 2) if use_delay else 0
+    ring_search = _pow2(max(item.search.delay_steps for item in padded) + 2) if use_delay else 0
+
+    search_cases = _case_arrays(padded, lambda item: item.search, n_plant, n_search)
+    report_cases = _case_arrays(padded, lambda item: item.report, n_plant, n_report)
+    stand_in = _loop_arrays(padded, lambda item: item.report, n_stand_in, stand_in=True)
+    lower = jnp.asarray(np.stack([item.lower for item in padded])[:, None, :])
+    upper = jnp.asarray(np.stack([item.upper for item in padded])[:, None, :])
+    theta0 = jnp.asarray(np.broadcast_to(_start_points(options), (size, options.starts, 3)))
+
+    out = search(search_cases, theta0, lower, upper, options.learning_rate, n_search,
+                 ring_search, options.iterations)
+    candidates = np.concatenate([np.asarray(out.best_theta), np.asarray(out.last_theta)], axis=1)
+    losses = np.concatenate([np.asarray(out.best_loss), np.asarray(out.last_loss)], axis=1)
+    scale = np.stack([item.scale for item in padded])
+    gains = candidates * scale[:, None, :]
+    max_real = _max_real(np.asarray(_closed_loop_matrices(stand_in, jnp.asarray(gains))))
+    stable = max_real < 0.0
+    ranked = np.where(stable & np.isfinite(losses), losses, np.inf)
+    any_stable = np.isfinite(ranked).any(axis=1)
+    pick = np.where(any_stable, ranked.argmin(axis=1),
+                    np.where(np.isfinite(losses), losses, np.inf).argmin(axis=1))
+    chosen = candidates[np.arange(size), pick]
+
+    if options.polish_iterations > 0:
+        polished = search(report_cases, jnp.asarray(chosen[:, None, :]), lower, upper,
+                          options.polish_learning_rate, n_report, ring,
+                          options.polish_iterations)
+        polished_theta = np.asarray(polished.best_theta)[:, 0]
+        polished_max = _max_real(np.asarray(_closed_loop_matrices(
+            stand_in, jnp.asarray((polished_theta * scale)[:, None, :]))))[:, 0]
+        keep = (polished_max < 0.0) | ~any_stable
+        chosen = np.where(keep[:, None], polished_theta, chosen)
+
+    final_gains = chosen * scale
+    y = np.asarray(simulate_batch(report_cases, jnp.asarray(final_gains), n_report, ring))
+    objective = np.asarray(objective_values(report_cases, jnp.asarray(chosen[:, None, :]),
+                                            n_report, ring))[:, 0]
+    matrices = np.asarray(_closed_loop_matrices(stand_in, jnp.asarray(final_gains[:, None, :])))
+    iterations = options.iterations + options.polish_iterations
+    return [
+        _result(item, final_gains[i], chosen[i], objective[i], y[i], matrices[i, 0], options,
+                iterations)
+        for i, item in enumerate(items)
+    ]
+
+
+def _result(item: _Prepared, gains, theta, objective, y_padded, matrix, options, iterations):
+    case = item.case
+    grid = item.report
+    t = np.arange(grid.n_steps + 1) * grid.dt
+    y = np.asarray(y_padded[: grid.n_steps + 1])
+    y_target, _ = _target_on(case, grid, grid.n_steps)
+    n = item.stand_in[0].shape[0]
+    keep = list(range(n)) + [n] + ([n + 1] if case.structure == "PIDF" else [])
+    a_cl = matrix[np.ix_(keep, keep)]
+    poles = np.linalg.eigvals(a_cl)
+    stable = bool(np.all(poles.real < 0.0))
+    iae = float(np.trapezoid(np.abs(1.0 - y), t))
+    if stable:
+        info = _step_info(y, t, has_integral=float(gains[1]) > 0.0)
+        at_cap = np.any((theta >= item.upper * (1 - 1e-9)) & (item.upper > item.lower))
+        status = Status.GAIN_AT_UPPER_BOUND if at_cap else Status.SUCCESSFUL
+    else:
+        info = {"SettlingTime": math.inf, "Overshoot": math.inf, "RiseTime": math.inf}
+        status = Status.NO_STABLE_SOLUTION
+    kd = float(gains[2]) if case.structure != "PI" else 0.0
+    return TuneResult(
+        plant=case.plant, structure=case.structure, ts=case.ts, po=case.po,
+        kp=float(gains[0]), ki=float(gains[1]), kd=kd, tf=case.tf,
+        objective=float(objective), iae=iae, settling_time=float(info["SettlingTime"]),
+        overshoot=float(info["Overshoot"]), rise_time=float(info["RiseTime"]), poles=poles,
+        stable=stable, status=status, dt=grid.dt, starts=options.starts, iterations=iterations,
+        t=t, y=y, y_target=y_target,
+    )
+
+
+def _step_info(y: np.ndarray, t: np.ndarray, has_integral: bool) -> dict[str, float]:
+    """MATLAB ``stepinfo`` figures (2 % band) by ``control.step_info``.
+
+    The final value is the closed loop's DC gain, as ``stepinfo(sys)`` uses: exactly 1 for a
+    stable unit-feedback loop with integral action (Ki > 0), else the settled last sample.
+    """
+    final = 1.0 if has_integral else float(y[-1])
+    info = control.step_info(y, t, yfinal=final, SettlingTimeThreshold=0.02)
+    return {k: float(info[k]) for k in ("SettlingTime", "Overshoot", "RiseTime")}
+
+
+def tune_cases(
+    cases: Sequence[Case],
+    options: TuneOptions | None = None,
+    *,
+    progress: bool = False,
+    on_chunk: Callable[[int, list[TuneResult]], None] | None = None,
+) -> BatchResult:
+    """Tune validated :class:`Case` objects, batching them into as few compiled calls as possible.
+
+    Cases are grouped by kernel (with or without dead time) and run in chunks of
+    ``options.chunk_size``. ``on_chunk(first_index, results)`` is called after each chunk, in case
+    order within a group, so a caller can write finished rows as they come. Returns the results in
+    the order of ``cases``.
+    """
+    options = options or TuneOptions()
+    prepared = [_prepare(case, options) for case in cases]
+    groups: dict[bool, list[int]] = {}
+    for index, item in enumerate(prepared):
+        groups.setdefault(item.case.plant.delay > 0.0, []).append(index)
+    results: list[TuneResult | None] = [None] * len(prepared)
+    chunks = [
+        indices[start : start + options.chunk_size]
+        for indices in groups.values()
+        for start in range(0, len(indices), options.chunk_size)
+    ]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(prepared), unit="case", desc="tuning")
+    try:
+        for chunk in chunks:
+            chunk_results = _run_chunk([prepared[i] for i in chunk], options)
+            for index, result in zip(chunk, chunk_results, strict=True):
+                results[index] = result
+            if on_chunk is not None:
+                on_chunk(chunk[0], chunk_results)
+            if bar is not None:
+                bar.update(len(chunk))
+    finally:
+        if bar is not None:
+            bar.close()
+    return BatchResult([r for r in results if r is not None])
+
+
+def tune(
+    plant: PlantLike,
+    ts: float | None = None,
+    po: float | None = None,
+    structure: str = "PID",
+    *,
+    tf: float | None = None,
+    delay: float | None = None,
+    target: tuple[Any, Any] | None = None,
+    lower: Any = None,
+    upper: Any = None,
+    name: str = "",
+    **options: Any,
+) -> TuneResult:
+    """Tune one PI/PID/PIDF controller the SOSTIAE way (paper eqs. 1-4).
+
+    Minimises the trapezoidal IAE between the closed-loop unit-step response and the second-order
+    target of settling time ``ts`` (s, 2 % band) and overshoot ``po`` (%), over
+    ``t = 0:dt:5 ts`` (``dt`` = 0.01 s, see :mod:`sostiae_jax.grid`), with gains in
+    ``[lower, upper]``; keeps the best start whose closed loop is stable.
+
+    Args:
+      plant: ``control.TransferFunction``, SISO ``control.StateSpace``, ``(num, den)``
+        (highest power first) or an expression such as ``"exp(-0.5*s)/(s+1)^2"``.
+      ts: settling time in seconds. po: percent overshoot in [0, 100); 0 is critically damped.
+      structure: ``"PI"``, ``"PID"`` (ideal, the paper's) or ``"PIDF"`` (needs ``tf``).
+      tf: derivative filter time constant in seconds (PIDF).
+      delay: input dead time in seconds, simulated exactly.
+      target: ``(t, y)`` arrays of a target response instead of ``ts``/``po``.
+      lower, upper: absolute gain bounds ``(Kp, Ki, Kd)``; default 0 and a cap of 100 in the
+        normalised units of :func:`gain_scale`.
+      **options: fields of :class:`TuneOptions` (``starts``, ``iterations``, ``seed``, ...).
+
+    Returns:
+      A :class:`~sostiae_jax.result.TuneResult`.
+
+    >>> r = tune(([1], [1, 3, 3, 1]), ts=2.5, po=1.0)
+    >>> round(r.kp, 2), round(r.ki, 2), round(r.kd, 2), round(r.iae, 3), r.stable
+    (2.87, 1.17, 2.62, 0.955, True)
+    """
+    case = make_case(plant, ts, po, structure, tf=tf, delay=delay, target=target, lower=lower,
+                     upper=upper, name=name)
+    return tune_cases([case], TuneOptions(**options))[0]
+
+
+def _as_list(value: Any, count: int, name: str) -> list[Any]:
+    if isinstance(value, str) or value is None or np.ndim(value) == 0:
+        return [value] * count
+    values = list(value)
+    if len(values) != count:
+        raise ValueError(f"{name}: give one value or one per plant ({count}), got {len(values)}")
+    return values
+
+
+def tune_batch(
+    plants: Sequence[PlantLike] | PlantLike,
+    ts: Any,
+    po: Any,
+    structure: str | Sequence[str] = "PID",
+    *,
+    tf: Any = None,
+    delays: Any = None,
+    names: Sequence[str] | None = None,
+    lower: Any = None,
+    upper: Any = None,
+    progress: bool = False,
+    **options: Any,
+) -> BatchResult:
+    """Tune every plant against every spec in one batched, compiled call.
+
+    ``ts`` and ``po`` are broadcast against each other with NumPy rules (pass a meshgrid for a
+    full design grid); the cases are all plants x all specs, plant-major: case
+    ``i * n_specs + j`` is plant ``i`` with spec ``j``. ``structure``, ``tf``, ``delays`` and
+    ``names`` take one value or one per plant. Other arguments as :func:`tune`.
+
+    >>> batch = tune_batch([([1], [1, 1]), ([1], [1, 2, 1])], ts=[2.5, 5.0], po=1.0,
+    ...                    starts=4)  # doctest: +SKIP
+    >>> len(batch), batch.kp.shape                                      # doctest: +SKIP
+    (4, (4,))
+    """
+    if isinstance(plants, str | Plant | control.TransferFunction | control.StateSpace) or (
+        isinstance(plants, tuple) and len(plants) == 2 and np.ndim(plants[0]) == 1
+    ):
+        plants = [plants]
+    plants = list(plants)  # type: ignore[arg-type]
+    if not plants:
+        raise ValueError("plants: give at least one plant")
+    try:
+        ts_arr, po_arr = np.broadcast_arrays(np.asarray(ts, dtype=float), np.asarray(po, dtype=float))
+    except ValueError:
+        raise ValueError("ts, po: shapes do not broadcast; pass equal shapes or a scalar") from None
+    specs = list(zip(ts_arr.ravel().tolist(), po_arr.ravel().tolist(), strict=True))
+    count = len(plants)
+    structures = _as_list(structure, count, "structure")
+    tfs = _as_list(tf, count, "tf")
+    delay_list = _as_list(delays, count, "delays")
+    name_list = _as_list(names if names is not None else "", count, "names")
+    cases = [
+        make_case(p, t, o, s, tf=f, delay=d, lower=lower, upper=upper, name=n)
+        for p, s, f, d, n in zip(plants, structures, tfs, delay_list, name_list, strict=True)
+        for t, o in specs
+    ]
+    return tune_cases(cases, TuneOptions(**options), progress=progress)

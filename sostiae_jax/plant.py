@@ -1,0 +1,199 @@
+"""Plants: validation at the door and a well-conditioned state-space realisation.
+
+A :class:`Plant` is the user-layer description of ``G(s) e^{-L s}``: a SISO, proper, finite,
+continuous-time transfer function with an optional input dead time ``L``. It is built once, in
+NumPy float64, and realised in state space (controllable form, then diagonally balanced with
+``scipy.linalg.matrix_balance`` so that high orders stay well conditioned). The jitted core only
+ever sees the realisation arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import control
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+from .expr import parse_plant_expression
+
+__all__ = ["Plant", "as_plant", "PlantLike"]
+
+PlantLike = Any  # control.TransferFunction | control.StateSpace | (num, den) | str | Plant
+
+
+def _coefficients(values: Any, name: str) -> np.ndarray:
+    try:
+        array = np.atleast_1d(np.asarray(values, dtype=np.float64)).ravel()
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{name}: coefficients must be numbers, highest power first, e.g. [1, 3, 3, 1]"
+        ) from None
+    if array.size == 0:
+        raise ValueError(f"{name}: empty polynomial; give coefficients, highest power first")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name}: coefficients must be finite (no NaN or inf)")
+    trimmed = np.trim_zeros(array, "f")
+    if trimmed.size == 0:
+        raise ValueError(f"{name}: the polynomial is all zeros; give a non-zero polynomial")
+    return trimmed
+
+
+@dataclass(frozen=True)
+class Plant:
+    """A validated SISO plant ``G(s) e^{-delay s}``.
+
+    Attributes:
+      num, den: transfer-function coefficients, highest power first, ``den`` monic.
+      delay: input dead time in seconds (>= 0).
+      a, b, c, d: a balanced state-space realisation of ``G`` (without the delay);
+        ``a`` is ``(n, n)``, ``b`` and ``c`` are ``(n,)``, ``d`` is a float.
+      name: a label for tables and figures.
+    """
+
+    num: np.ndarray
+    den: np.ndarray
+    delay: float
+    a: np.ndarray = field(repr=False)
+    b: np.ndarray = field(repr=False)
+    c: np.ndarray = field(repr=False)
+    d: float = field(repr=False)
+    name: str = ""
+
+    @property
+    def order(self) -> int:
+        """Number of plant states ``n`` (degree of ``den``)."""
+        return int(self.a.shape[0])
+
+    @property
+    def relative_degree(self) -> int:
+        """``deg den - deg num``: 0 biproper, 1 or more strictly proper."""
+        return len(self.den) - len(self.num)
+
+    @property
+    def markov1(self) -> float:
+        """First Markov parameter ``c b`` (non-zero exactly when the relative degree is 1)."""
+        return float(self.c @ self.b)
+
+    def tf(self) -> control.TransferFunction:
+        """``G(s)`` without the dead time, as a ``control.TransferFunction``."""
+        return control.tf(self.num.tolist(), self.den.tolist())
+
+    def frequency_response(self, omega: np.ndarray) -> np.ndarray:
+        """``G(j omega) e^{-j omega delay}`` (exact dead time), complex array like ``omega``."""
+        s = 1j * np.asarray(omega, dtype=np.float64)
+        return np.polyval(self.num, s) / np.polyval(self.den, s) * np.exp(-s * self.delay)
+
+    def label(self) -> str:
+        """A readable ``num/den`` string with the delay, for tables."""
+        if self.name:
+            return self.name
+        text = f"[{' '.join(f'{v:g}' for v in self.num)}]/[{' '.join(f'{v:g}' for v in self.den)}]"
+        return text + (f"*exp(-{self.delay:g}s)" if self.delay else "")
+
+
+def _realise(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, ...]:
+    a, b, c, d = scipy.signal.tf2ss(num, den)
+    if a.size == 0:
+        return np.zeros((0, 0)), np.zeros(0), np.zeros(0), float(np.ravel(d)[0])
+    return _balance(a, b, c, d)
+
+
+def _balance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: Any) -> tuple[np.ndarray, ...]:
+    a_bal, scale = scipy.linalg.matrix_balance(a, permute=False, separate=True)
+    scale = np.asarray(scale[0], dtype=np.float64)
+    b_bal = np.ravel(b) / scale
+    c_bal = np.ravel(c) * scale
+    return (
+        np.asarray(a_bal, dtype=np.float64),
+        b_bal.astype(np.float64),
+        c_bal.astype(np.float64),
+        float(np.ravel(d)[0]),
+    )
+
+
+def _from_coefficients(num: Any, den: Any, delay: float, name: str) -> Plant:
+    num_arr = _coefficients(num, "num")
+    den_arr = _coefficients(den, "den")
+    if len(num_arr) > len(den_arr):
+        raise ValueError(
+            f"plant: improper (numerator degree {len(num_arr) - 1} > denominator degree "
+            f"{len(den_arr) - 1}); a physical plant needs deg num <= deg den"
+        )
+    if len(den_arr) == 1:
+        raise ValueError("plant: a static gain has no dynamics to tune against; add a pole")
+    lead = den_arr[0]
+    num_arr, den_arr = num_arr / lead, den_arr / lead
+    a, b, c, d = _realise(num_arr, den_arr)
+    return Plant(num_arr, den_arr, delay, a, b, c, d, name)
+
+
+def _check_delay(delay: Any) -> float:
+    try:
+        value = float(delay)
+    except (TypeError, ValueError):
+        raise ValueError("delay: dead time must be a number of seconds >= 0") from None
+    if not math.isfinite(value) or value < 0.0:
+        raise ValueError(f"delay={delay!r}: dead time must be a finite number of seconds >= 0")
+    return value
+
+
+def as_plant(plant: PlantLike, delay: float | None = None, name: str = "") -> Plant:
+    """Validate and convert a user plant into a :class:`Plant`.
+
+    Accepts a ``control.TransferFunction`` or SISO ``control.StateSpace`` (continuous time), a
+    ``(num, den)`` pair of coefficient sequences (highest power first), an expression string in
+    ``s`` such as ``"exp(-0.5*s)/(s+1)^2"`` (parsed safely, see :mod:`sostiae_jax.expr`), or a
+    :class:`Plant`. ``delay`` is an input dead time in seconds, added to any in the expression.
+    Open-loop unstable and integrating plants are allowed: the closed loop decides.
+
+    Raises ``ValueError`` with a one-line message naming the argument and the fix.
+
+    >>> p = as_plant(([1], [1, 3, 3, 1]), delay=0.5)
+    >>> p.order, p.relative_degree, p.delay
+    (3, 3, 0.5)
+    """
+    extra_delay = 0.0 if delay is None else _check_delay(delay)
+    if isinstance(plant, Plant):
+        if extra_delay == 0.0 and not name:
+            return plant
+        return Plant(
+            plant.num, plant.den, plant.delay + extra_delay, plant.a, plant.b, plant.c, plant.d,
+            name or plant.name,
+        )
+    if isinstance(plant, str):
+        num, den, expr_delay = parse_plant_expression(plant)
+        return _from_coefficients(num, den, expr_delay + extra_delay, name)
+    if isinstance(plant, control.StateSpace | control.TransferFunction):
+        if not plant.isctime(strict=False) or (plant.dt not in (0, None)):
+            raise ValueError("plant: only continuous-time systems are supported (dt = 0)")
+        if plant.ninputs != 1 or plant.noutputs != 1:
+            raise ValueError(
+                f"plant: SISO systems only, got {plant.noutputs} outputs x {plant.ninputs} inputs;"
+                " tune each channel separately"
+            )
+        if isinstance(plant, control.TransferFunction):
+            return _from_coefficients(plant.num[0][0], plant.den[0][0], extra_delay, name)
+        a = np.asarray(plant.A, dtype=np.float64)
+        b, c, d = (np.asarray(m, dtype=np.float64) for m in (plant.B, plant.C, plant.D))
+        if not all(np.all(np.isfinite(m)) for m in (a, b, c, d)):
+            raise ValueError("plant: the state-space matrices must be finite (no NaN or inf)")
+        if a.shape[0] == 0:
+            raise ValueError("plant: a static gain has no dynamics to tune against; add a pole")
+        tf = control.ss2tf(plant)
+        num = np.trim_zeros(np.asarray(tf.num[0][0], dtype=np.float64), "f")
+        den = np.asarray(tf.den[0][0], dtype=np.float64)
+        if num.size == 0 or not np.any(np.abs(num) > 1e-14 * np.max(np.abs(den))):
+            raise ValueError("plant: the transfer function is identically zero")
+        a_bal, b_bal, c_bal, d_bal = _balance(a, b, c, d)
+        return Plant(num / den[0], den / den[0], extra_delay, a_bal, b_bal, c_bal, d_bal, name)
+    if isinstance(plant, Sequence) and len(plant) == 2:
+        return _from_coefficients(plant[0], plant[1], extra_delay, name)
+    raise ValueError(
+        f"plant: cannot use a {type(plant).__name__}; pass a control.TransferFunction, a SISO "
+        "control.StateSpace, a (num, den) pair or an expression such as '1/(s+1)^3'"
+    )
