@@ -10,7 +10,17 @@ from ._setup import configure_jax
 
 configure_jax()
 
-from .api import Case, TuneOptions, gain_scale, make_case, tune, tune_batch, tune_cases  # noqa: E402
+from .api import (  # noqa: E402
+    Case,
+    TuneOptions,
+    evaluate,
+    evaluate_cases,
+    gain_scale,
+    make_case,
+    tune,
+    tune_batch,
+    tune_cases,
+)
 from .expr import parse_plant_expression  # noqa: E402
 from .plant import Plant, as_plant  # noqa: E402
 from .result import RESULT_KEYS, BatchResult, Status, TuneResult  # noqa: E402
@@ -32,6 +42,8 @@ __all__ = [
     "as_plant",
     "controller_tf",
     "damping_ratio",
+    "evaluate",
+    "evaluate_cases",
     "gain_scale",
     "make_case",
     "natural_frequency",

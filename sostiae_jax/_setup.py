@@ -28,9 +28,10 @@ def configure_jax() -> None:
 
     jax.config.update("jax_enable_x64", True)
     cache = os.environ.get(
-        "SOSTIAE_JAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "sostiae-jax", "xla")
+        "SOSTIAE_JAX_CACHE_DIR",
+        os.path.join(os.path.expanduser("~"), ".cache", "sostiae-jax", "xla"),
     )
-    if cache and not jax.config.jax_compilation_cache_dir:
+    if cache and not getattr(jax.config, "jax_compilation_cache_dir", None):
         try:
             os.makedirs(cache, exist_ok=True)
             jax.config.update("jax_compilation_cache_dir", cache)

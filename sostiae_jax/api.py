@@ -30,7 +30,17 @@ from .simulate import LoopArrays, closed_loop_rows, trapezoid_weights
 from .structures import derivative_mode, validate_structure
 from .target import resample_target, target_response
 
-__all__ = ["Case", "TuneOptions", "make_case", "tune", "tune_batch", "tune_cases", "gain_scale"]
+__all__ = [
+    "Case",
+    "TuneOptions",
+    "evaluate",
+    "evaluate_cases",
+    "gain_scale",
+    "make_case",
+    "tune",
+    "tune_batch",
+    "tune_cases",
+]
 
 #: Default cap on the normalised gains (see :func:`gain_scale`): Kp <= 100 kappa,
 #: Ki <= 100 kappa/Ts, Kd <= 100 kappa Ts.
@@ -155,12 +165,23 @@ def make_case(
         po_value = _percent(po)
     lower_b = _bounds(lower, "lower")
     upper_b = _bounds(upper, "upper")
-    if lower_b is not None and upper_b is not None and any(
-        lo > up for lo, up in zip(lower_b, upper_b, strict=True)
+    if (
+        lower_b is not None
+        and upper_b is not None
+        and any(lo > up for lo, up in zip(lower_b, upper_b, strict=True))
     ):
         raise ValueError("lower, upper: every lower bound must be <= its upper bound")
-    return Case(plant_obj, structure, tf_value, ts_value, po_value, target_arrays, lower_b,
-                upper_b, name or plant_obj.name)
+    return Case(
+        plant_obj,
+        structure,
+        tf_value,
+        ts_value,
+        po_value,
+        target_arrays,
+        lower_b,
+        upper_b,
+        name or plant_obj.name,
+    )
 
 
 def _positive(value: Any, name: str) -> float:
@@ -208,7 +229,7 @@ class _Prepared:
     stand_in: tuple[np.ndarray, np.ndarray, np.ndarray, float] = field(repr=False)
 
 
-def _pade_stand_in(plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+def _pade_stand_in(plant: Plant) -> plant_module.Realisation:
     if plant.delay == 0.0:
         return plant.a, plant.b, plant.c, plant.d
     num, den = control.pade(plant.delay, PADE_ORDER)
@@ -222,13 +243,15 @@ def _pade_stand_in(plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray, fl
     a[n:, n:] = ad
     b = np.concatenate([plant.b * dd, bd])
     c = np.concatenate([plant.c, plant.d * cd])
-    return a, b, c, plant.d * dd
+    return a, b, c, float(plant.d * dd)
 
 
 def _prepare(case: Case, options: TuneOptions) -> _Prepared:
     scale = gain_scale(case.plant, case.ts)
     lower = np.zeros(3) if case.lower is None else np.asarray(case.lower) / scale
-    upper = np.full(3, DEFAULT_UPPER_THETA) if case.upper is None else np.asarray(case.upper) / scale
+    upper = (
+        np.full(3, DEFAULT_UPPER_THETA) if case.upper is None else np.asarray(case.upper) / scale
+    )
     if case.structure == "PI":
         lower[2] = upper[2] = 0.0
     if np.any(lower > upper):
@@ -257,8 +280,9 @@ def _pad_matrix(a: np.ndarray, b: np.ndarray, c: np.ndarray, n: int):
     return a_pad, b_pad, c_pad
 
 
-def _loop_arrays(items: Sequence[_Prepared], grid_of: Callable[[_Prepared], Grid], n: int,
-                 stand_in: bool = False) -> LoopArrays:
+def _loop_arrays(
+    items: Sequence[_Prepared], grid_of: Callable[[_Prepared], Grid], n: int, stand_in: bool = False
+) -> LoopArrays:
     rows = []
     for item in items:
         if stand_in:
@@ -277,8 +301,9 @@ def _loop_arrays(items: Sequence[_Prepared], grid_of: Callable[[_Prepared], Grid
         filtered=jnp.asarray((mode == 2).astype(np.float64)),
         tf=jnp.asarray(np.array([item.case.tf if item.case.tf > 0 else 1.0 for item in items])),
         h=jnp.asarray(np.array([g.dt for g in grids])),
-        delay_steps=jnp.asarray(np.array([0 if stand_in else g.delay_steps for g in grids],
-                                         dtype=np.int32)),
+        delay_steps=jnp.asarray(
+            np.array([0 if stand_in else g.delay_steps for g in grids], dtype=np.int32)
+        ),
     )
 
 
@@ -290,17 +315,19 @@ def _target_on(case: Case, grid: Grid, n_steps: int) -> tuple[np.ndarray, np.nda
         y = resample_target(case.target[0], case.target[1], t)
     padded = np.zeros(n_steps + 1)
     padded[: grid.n_steps + 1] = y
-    weights = np.asarray(trapezoid_weights(grid.dt, grid.n_steps, n_steps))
+    weights = np.asarray(trapezoid_weights(grid.dt, jnp.asarray(grid.n_steps), n_steps))
     return padded, weights
 
 
 def _case_arrays(items, grid_of, n_plant, n_steps) -> CaseArrays:
     loop = _loop_arrays(items, grid_of, n_plant)
-    targets, weights = zip(*[_target_on(item.case, grid_of(item), n_steps) for item in items],
-                           strict=True)
+    targets, weights = zip(
+        *[_target_on(item.case, grid_of(item), n_steps) for item in items], strict=True
+    )
     scale = np.stack([item.scale for item in items])
-    return CaseArrays(loop, jnp.asarray(np.stack(targets)), jnp.asarray(np.stack(weights)),
-                      jnp.asarray(scale))
+    return CaseArrays(
+        loop, jnp.asarray(np.stack(targets)), jnp.asarray(np.stack(weights)), jnp.asarray(scale)
+    )
 
 
 @jax.jit
@@ -327,11 +354,28 @@ def _max_real(matrices: np.ndarray) -> np.ndarray:
     return np.max(eig.real, axis=-1)
 
 
-def _run_chunk(items: list[_Prepared], options: TuneOptions) -> list[TuneResult]:
-    real = len(items)
-    size = min(_pow2(real), _pow2(options.chunk_size))
-    size = max(size, real)
-    padded = items + [items[0]] * (size - real)
+@dataclass
+class _Chunk:
+    """One padded, fixed-shape batch and its arrays on the search and reporting grids."""
+
+    items: list[_Prepared]
+    size: int
+    n_stand_in: int
+    n_search: int
+    n_report: int
+    ring: int
+    ring_search: int
+    search_cases: CaseArrays
+    report_cases: CaseArrays
+    stand_in: LoopArrays
+    lower: jax.Array
+    upper: jax.Array
+    scale: np.ndarray
+
+
+def _make_chunk(items: list[_Prepared], chunk_size: int) -> _Chunk:
+    size = max(min(_pow2(len(items)), _pow2(chunk_size)), len(items))
+    padded = items + [items[0]] * (size - len(items))
     use_delay = items[0].case.plant.delay > 0.0
     n_plant = _bucket(max(item.case.plant.order for item in padded), 4)
     n_stand_in = _bucket(max(item.stand_in[0].shape[0] for item in padded), 4)
@@ -339,59 +383,115 @@ def _run_chunk(items: list[_Prepared], options: TuneOptions) -> list[TuneResult]
     n_report = _bucket(max(item.report.n_steps for item in padded), 256)
     ring = _pow2(max(item.report.delay_steps for item in padded) + 2) if use_delay else 0
     ring_search = _pow2(max(item.search.delay_steps for item in padded) + 2) if use_delay else 0
+    return _Chunk(
+        items=items,
+        size=size,
+        n_stand_in=n_stand_in,
+        n_search=n_search,
+        n_report=n_report,
+        ring=ring,
+        ring_search=ring_search,
+        search_cases=_case_arrays(padded, lambda item: item.search, n_plant, n_search),
+        report_cases=_case_arrays(padded, lambda item: item.report, n_plant, n_report),
+        stand_in=_loop_arrays(padded, lambda item: item.report, n_stand_in, stand_in=True),
+        lower=jnp.asarray(np.stack([item.lower for item in padded])[:, None, :]),
+        upper=jnp.asarray(np.stack([item.upper for item in padded])[:, None, :]),
+        scale=np.stack([item.scale for item in padded]),
+    )
 
-    search_cases = _case_arrays(padded, lambda item: item.search, n_plant, n_search)
-    report_cases = _case_arrays(padded, lambda item: item.report, n_plant, n_report)
-    stand_in = _loop_arrays(padded, lambda item: item.report, n_stand_in, stand_in=True)
-    lower = jnp.asarray(np.stack([item.lower for item in padded])[:, None, :])
-    upper = jnp.asarray(np.stack([item.upper for item in padded])[:, None, :])
+
+def _max_real_of(chunk: _Chunk, theta: np.ndarray) -> np.ndarray:
+    """Largest closed-loop pole real part for theta ``(B, K, 3)`` -> ``(B, K)``."""
+    gains = jnp.asarray(theta * chunk.scale[:, None, :])
+    return _max_real(np.asarray(_closed_loop_matrices(chunk.stand_in, gains)))
+
+
+def _search_chunk(chunk: _Chunk, options: TuneOptions) -> np.ndarray:
+    """Search from every start, select the best stable candidate, polish; theta ``(B, 3)``."""
+    size = chunk.size
     theta0 = jnp.asarray(np.broadcast_to(_start_points(options), (size, options.starts, 3)))
-
-    out = search(search_cases, theta0, lower, upper, options.learning_rate, n_search,
-                 ring_search, options.iterations)
+    out = search(
+        chunk.search_cases,
+        theta0,
+        chunk.lower,
+        chunk.upper,
+        options.learning_rate,
+        chunk.n_search,
+        chunk.ring_search,
+        options.iterations,
+    )
     candidates = np.concatenate([np.asarray(out.best_theta), np.asarray(out.last_theta)], axis=1)
     losses = np.concatenate([np.asarray(out.best_loss), np.asarray(out.last_loss)], axis=1)
-    scale = np.stack([item.scale for item in padded])
-    gains = candidates * scale[:, None, :]
-    max_real = _max_real(np.asarray(_closed_loop_matrices(stand_in, jnp.asarray(gains))))
-    stable = max_real < 0.0
-    ranked = np.where(stable & np.isfinite(losses), losses, np.inf)
+    stable = _max_real_of(chunk, candidates) < 0.0
+    finite = np.where(np.isfinite(losses), losses, np.inf)
+    ranked = np.where(stable, finite, np.inf)
     any_stable = np.isfinite(ranked).any(axis=1)
-    pick = np.where(any_stable, ranked.argmin(axis=1),
-                    np.where(np.isfinite(losses), losses, np.inf).argmin(axis=1))
+    pick = np.where(any_stable, ranked.argmin(axis=1), finite.argmin(axis=1))
     chosen = candidates[np.arange(size), pick]
-
     if options.polish_iterations > 0:
-        polished = search(report_cases, jnp.asarray(chosen[:, None, :]), lower, upper,
-                          options.polish_learning_rate, n_report, ring,
-                          options.polish_iterations)
+        polished = search(
+            chunk.report_cases,
+            jnp.asarray(chosen[:, None, :]),
+            chunk.lower,
+            chunk.upper,
+            options.polish_learning_rate,
+            chunk.n_report,
+            chunk.ring,
+            options.polish_iterations,
+        )
         polished_theta = np.asarray(polished.best_theta)[:, 0]
-        polished_max = _max_real(np.asarray(_closed_loop_matrices(
-            stand_in, jnp.asarray((polished_theta * scale)[:, None, :]))))[:, 0]
-        keep = (polished_max < 0.0) | ~any_stable
+        keep = (_max_real_of(chunk, polished_theta[:, None, :])[:, 0] < 0.0) | ~any_stable
         chosen = np.where(keep[:, None], polished_theta, chosen)
+    return chosen
 
-    final_gains = chosen * scale
-    y = np.asarray(simulate_batch(report_cases, jnp.asarray(final_gains), n_report, ring))
-    objective = np.asarray(objective_values(report_cases, jnp.asarray(chosen[:, None, :]),
-                                            n_report, ring))[:, 0]
-    matrices = np.asarray(_closed_loop_matrices(stand_in, jnp.asarray(final_gains[:, None, :])))
-    iterations = options.iterations + options.polish_iterations
+
+def _report_chunk(chunk: _Chunk, theta: np.ndarray, starts: int, iterations: int):
+    """Every reported figure, on the reporting grid, for theta ``(B, 3)``."""
+    final_gains = theta * chunk.scale
+    y = np.asarray(
+        simulate_batch(chunk.report_cases, jnp.asarray(final_gains), chunk.n_report, chunk.ring)
+    )
+    objective = np.asarray(
+        objective_values(
+            chunk.report_cases, jnp.asarray(theta[:, None, :]), chunk.n_report, chunk.ring
+        )
+    )[:, 0]
+    matrices = np.asarray(
+        _closed_loop_matrices(chunk.stand_in, jnp.asarray(final_gains[:, None, :]))
+    )
     return [
-        _result(item, final_gains[i], chosen[i], objective[i], y[i], matrices[i, 0], options,
-                iterations)
-        for i, item in enumerate(items)
+        _result(
+            item,
+            final_gains[i],
+            theta[i],
+            objective[i],
+            y[i],
+            matrices[i, 0],
+            chunk.n_stand_in,
+            starts,
+            iterations,
+        )
+        for i, item in enumerate(chunk.items)
     ]
 
 
-def _result(item: _Prepared, gains, theta, objective, y_padded, matrix, options, iterations):
+def _run_chunk(items: list[_Prepared], options: TuneOptions) -> list[TuneResult]:
+    chunk = _make_chunk(items, options.chunk_size)
+    theta = _search_chunk(chunk, options)
+    return _report_chunk(
+        chunk, theta, options.starts, options.iterations + options.polish_iterations
+    )
+
+
+def _result(item: _Prepared, gains, theta, objective, y_padded, matrix, n_pad, starts, iterations):
     case = item.case
     grid = item.report
     t = np.arange(grid.n_steps + 1) * grid.dt
     y = np.asarray(y_padded[: grid.n_steps + 1])
     y_target, _ = _target_on(case, grid, grid.n_steps)
+    # plant states, the integrator and (PIDF) the filter; padding and unused states are decoupled
     n = item.stand_in[0].shape[0]
-    keep = list(range(n)) + [n] + ([n + 1] if case.structure == "PIDF" else [])
+    keep = list(range(n)) + [n_pad] + ([n_pad + 1] if case.structure == "PIDF" else [])
     a_cl = matrix[np.ix_(keep, keep)]
     poles = np.linalg.eigvals(a_cl)
     stable = bool(np.all(poles.real < 0.0))
@@ -405,12 +505,28 @@ def _result(item: _Prepared, gains, theta, objective, y_padded, matrix, options,
         status = Status.NO_STABLE_SOLUTION
     kd = float(gains[2]) if case.structure != "PI" else 0.0
     return TuneResult(
-        plant=case.plant, structure=case.structure, ts=case.ts, po=case.po,
-        kp=float(gains[0]), ki=float(gains[1]), kd=kd, tf=case.tf,
-        objective=float(objective), iae=iae, settling_time=float(info["SettlingTime"]),
-        overshoot=float(info["Overshoot"]), rise_time=float(info["RiseTime"]), poles=poles,
-        stable=stable, status=status, dt=grid.dt, starts=options.starts, iterations=iterations,
-        t=t, y=y, y_target=y_target,
+        plant=case.plant,
+        structure=case.structure,
+        ts=case.ts,
+        po=case.po,
+        kp=float(gains[0]),
+        ki=float(gains[1]),
+        kd=kd,
+        tf=case.tf,
+        objective=float(objective),
+        iae=iae,
+        settling_time=float(info["SettlingTime"]),
+        overshoot=float(info["Overshoot"]),
+        rise_time=float(info["RiseTime"]),
+        poles=poles,
+        stable=stable,
+        status=status,
+        dt=grid.dt,
+        starts=starts,
+        iterations=iterations,
+        t=t,
+        y=y,
+        y_target=y_target,
     )
 
 
@@ -470,6 +586,46 @@ def tune_cases(
     return BatchResult([r for r in results if r is not None])
 
 
+def evaluate(
+    plant: PlantLike,
+    kp: float,
+    ki: float,
+    kd: float = 0.0,
+    *,
+    ts: float | None = None,
+    po: float | None = None,
+    structure: str = "PID",
+    tf: float | None = None,
+    delay: float | None = None,
+    target: tuple[Any, Any] | None = None,
+) -> TuneResult:
+    """Every figure of :func:`tune` for given gains, without optimising (e.g. pidtune's gains).
+
+    ``ts``/``po`` (or ``target``) set the target and the horizon, as in :func:`tune`.
+
+    >>> r = evaluate(([1], [1, 3, 3, 1]), 2.1751, 0.8474, 1.3958, ts=2.5, po=1.0)
+    >>> round(r.iae, 4)
+    1.2993
+    """
+    case = make_case(plant, ts, po, structure, tf=tf, delay=delay, target=target)
+    return evaluate_cases([case], np.array([[kp, ki, kd]], dtype=np.float64))[0]
+
+
+def evaluate_cases(cases: Sequence[Case], gains: Any) -> BatchResult:
+    """Figures for given absolute gains ``(len(cases), 3)`` on each case's reporting grid."""
+    gains = np.asarray(gains, dtype=np.float64)
+    if gains.shape != (len(cases), 3) or not np.all(np.isfinite(gains)):
+        raise ValueError(f"gains: need a finite array of shape ({len(cases)}, 3) (Kp, Ki, Kd)")
+    options = TuneOptions()
+    prepared = [_prepare(case, options) for case in cases]
+    results: list[TuneResult] = []
+    for index, item in enumerate(prepared):
+        chunk = _make_chunk([item], 1)
+        theta = gains[index : index + 1] / chunk.scale
+        results.extend(_report_chunk(chunk, theta, 0, 0))
+    return BatchResult(results)
+
+
 def tune(
     plant: PlantLike,
     ts: float | None = None,
@@ -510,8 +666,18 @@ def tune(
     >>> round(r.kp, 2), round(r.ki, 2), round(r.kd, 2), round(r.iae, 3), r.stable
     (2.87, 1.17, 2.62, 0.955, True)
     """
-    case = make_case(plant, ts, po, structure, tf=tf, delay=delay, target=target, lower=lower,
-                     upper=upper, name=name)
+    case = make_case(
+        plant,
+        ts,
+        po,
+        structure,
+        tf=tf,
+        delay=delay,
+        target=target,
+        lower=lower,
+        upper=upper,
+        name=name,
+    )
     return tune_cases([case], TuneOptions(**options))[0]
 
 
@@ -558,7 +724,9 @@ def tune_batch(
     if not plants:
         raise ValueError("plants: give at least one plant")
     try:
-        ts_arr, po_arr = np.broadcast_arrays(np.asarray(ts, dtype=float), np.asarray(po, dtype=float))
+        ts_arr, po_arr = np.broadcast_arrays(
+            np.asarray(ts, dtype=float), np.asarray(po, dtype=float)
+        )
     except ValueError:
         raise ValueError("ts, po: shapes do not broadcast; pass equal shapes or a scalar") from None
     specs = list(zip(ts_arr.ravel().tolist(), po_arr.ravel().tolist(), strict=True))

@@ -37,7 +37,9 @@ class _Rational:
 
     def _check(self) -> _Rational:
         if max(len(self.num), len(self.den)) - 1 > MAX_DEGREE:
-            raise ValueError(f"plant: polynomial degree above {MAX_DEGREE}; simplify the expression")
+            raise ValueError(
+                f"plant: polynomial degree above {MAX_DEGREE}; simplify the expression"
+            )
         if not (np.all(np.isfinite(self.num)) and np.all(np.isfinite(self.den))):
             raise ValueError("plant: the expression overflows to a non-finite coefficient")
         return self
@@ -165,10 +167,10 @@ class _Parser:
     def atom(self) -> _Rational:
         kind, text = self.take()
         if kind == "num":
-            value = float(text)
-            if not math.isfinite(value):
+            number = float(text)
+            if not math.isfinite(number):
                 raise ValueError(f"plant: number {text!r} is not finite")
-            return _Rational(np.array([value]), np.array([1.0]))
+            return _Rational(np.array([number]), np.array([1.0]))
         if kind == "name":
             if text == "s":
                 return _Rational(np.array([1.0, 0.0]), np.array([1.0]))
@@ -189,7 +191,9 @@ class _Parser:
         den = np.trim_zeros(argument.den, "f")
         linear = len(den) == 1 and len(num) == 2 and num[1] == 0.0 and argument.delay == 0.0
         if not linear or num[0] / den[0] > 0.0:
-            raise ValueError("plant: exp() must hold -L*s with a dead time L >= 0, e.g. exp(-0.5*s)")
+            raise ValueError(
+                "plant: exp() must hold -L*s with a dead time L >= 0, e.g. exp(-0.5*s)"
+            )
         return _Rational(np.array([1.0]), np.array([1.0]), float(-num[0] / den[0]))
 
 
@@ -215,7 +219,9 @@ def parse_plant_expression(text: str) -> tuple[np.ndarray, np.ndarray, float]:
     if parser.peek() is not None:
         raise ValueError(f"plant: unexpected {parser.peek()[1]!r} after the end of the expression")  # type: ignore[index]
     if value.delay < 0.0:
-        raise ValueError("plant: the expression has a negative net delay (exp(+L*s)); use exp(-L*s)")
+        raise ValueError(
+            "plant: the expression has a negative net delay (exp(+L*s)); use exp(-L*s)"
+        )
     num = np.trim_zeros(np.asarray(value.num, dtype=np.float64), "f")
     den = np.trim_zeros(np.asarray(value.den, dtype=np.float64), "f")
     if num.size == 0:

@@ -96,14 +96,17 @@ class Plant:
         return text + (f"*exp(-{self.delay:g}s)" if self.delay else "")
 
 
-def _realise(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, ...]:
+Realisation = tuple[np.ndarray, np.ndarray, np.ndarray, float]
+
+
+def _realise(num: np.ndarray, den: np.ndarray) -> Realisation:
     a, b, c, d = scipy.signal.tf2ss(num, den)
     if a.size == 0:
         return np.zeros((0, 0)), np.zeros(0), np.zeros(0), float(np.ravel(d)[0])
     return _balance(a, b, c, d)
 
 
-def _balance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: Any) -> tuple[np.ndarray, ...]:
+def _balance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: Any) -> Realisation:
     a_bal, scale = scipy.linalg.matrix_balance(a, permute=False, separate=True)
     scale = np.asarray(scale[0], dtype=np.float64)
     b_bal = np.ravel(b) / scale
@@ -162,7 +165,13 @@ def as_plant(plant: PlantLike, delay: float | None = None, name: str = "") -> Pl
         if extra_delay == 0.0 and not name:
             return plant
         return Plant(
-            plant.num, plant.den, plant.delay + extra_delay, plant.a, plant.b, plant.c, plant.d,
+            plant.num,
+            plant.den,
+            plant.delay + extra_delay,
+            plant.a,
+            plant.b,
+            plant.c,
+            plant.d,
             name or plant.name,
         )
     if isinstance(plant, str):

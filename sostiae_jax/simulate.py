@@ -8,7 +8,8 @@ Closed loop without dead time
 States ``x = [xp (n plant states), xi (integral of e), xf (derivative filter)]``, reference
 ``r = 1`` for ``t > 0``. The controller output is affine in ``[x, 1]``::
 
-    u = (Dc (1 - Cp xp) + Ki xi - (Kd/Tf) xf [PIDF] - Kd Cp Ap xp [PID]) / (1 + Dc Dp + Kd Cp Bp [PID])
+    u = (Dc (1 - Cp xp) + Ki xi - (Kd/Tf) xf [PIDF] - Kd Cp Ap xp [PID])
+        / (1 + Dc Dp + Kd Cp Bp [PID])
 
 with ``Dc = Kp (+ Kd/Tf for PIDF)``. For a step the closed-loop input is constant, so the zero-order
 hold discretisation ``[[Ad, Bd], [0, 1]] = expm([[A, B], [0, 0]] h)`` is exact at the samples: the
@@ -104,7 +105,7 @@ def closed_loop_rows(loop: LoopArrays, gains: jax.Array):
 
 
 def step_response(loop: LoopArrays, gains: jax.Array, n_steps: int) -> jax.Array:
-    """Unit-step response ``y`` at ``t = 0, h, ..., n_steps h`` (no dead time), shape ``(n_steps+1,)``.
+    """Unit-step response ``y`` at ``t = 0, h, ..., n_steps h`` (no dead time), ``(n_steps+1,)``.
 
     ``y[0]`` is ``y(0+)`` (non-zero for a biproper loop), as in ``control.step_response``.
     """
@@ -149,9 +150,7 @@ def _delay_rows(loop: LoopArrays, gains: jax.Array):
     return rows, u_row, y_row, jump
 
 
-def delay_step_response(
-    loop: LoopArrays, gains: jax.Array, n_steps: int, ring: int
-) -> jax.Array:
+def delay_step_response(loop: LoopArrays, gains: jax.Array, n_steps: int, ring: int) -> jax.Array:
     """Unit-step response with the exact input dead time ``loop.delay_steps * loop.h``.
 
     ``ring`` (static) must exceed the largest ``delay_steps`` in the batch. Returns ``y`` at
@@ -201,7 +200,7 @@ def delay_step_response(
 
 
 def trapezoid_weights(h, n_valid: jax.Array, n_steps: int) -> jax.Array:
-    """Trapezoid weights on ``t = 0..n_steps h``, zero past ``n_valid`` steps; shape ``(n_steps+1,)``."""
+    """Trapezoid weights on ``t = 0..n_steps h``, zero past ``n_valid`` steps; ``(n_steps+1,)``."""
     k = jnp.arange(n_steps + 1)
     w = jnp.where(k <= n_valid, h, 0.0)
     return jnp.where((k == 0) | (k == n_valid), 0.5 * h, w)

@@ -55,8 +55,8 @@ def target_tf(ts: float, po: float) -> control.TransferFunction:
     """The target ``wn^2 / (s^2 + 2 zeta wn s + wn^2)`` as a ``control.TransferFunction`` (eq. 3).
 
     >>> tf = target_tf(2.5, 1.0)
-    >>> [round(c, 4) for c in tf.den[0][0]]
-    [1.0, 3.2, 3.7517]
+    >>> [round(float(c), 4) for c in tf.den[0][0]]
+    [1.0, 3.2, 3.7514]
     """
     zeta = damping_ratio(po)
     wn = natural_frequency(ts, zeta)

@@ -1,0 +1,57 @@
+import control
+import numpy as np
+import pytest
+
+from sostiae_jax import as_plant
+
+
+def _response(plant, omega):
+    s = 1j * omega
+    return plant.c @ np.linalg.solve(s * np.eye(plant.order) - plant.a, plant.b) + plant.d
+
+
+@pytest.mark.parametrize(
+    "given",
+    [
+        control.tf([1], [1, 3, 3, 1]),
+        control.ss(control.tf([-0.5, 1], [1, 3, 3, 1])),
+        ([1, 0.5], [1, 1]),
+        ([1], [1, 8, 28, 56, 70, 56, 28, 8, 1]),
+        "1/(s*(s+1))",
+    ],
+)
+def test_realisation_matches_the_transfer_function(given):
+    plant = as_plant(given)
+    reference = plant.tf()
+    for omega in (0.1, 1.0, 7.0):
+        expected = complex(reference(1j * omega))
+        assert _response(plant, omega) == pytest.approx(expected, rel=1e-9)
+
+
+def test_delay_adds_to_expression_delay():
+    plant = as_plant("exp(-0.5*s)/(s+1)", delay=0.25)
+    assert plant.delay == pytest.approx(0.75)
+    assert plant.frequency_response(np.array([2.0]))[0] == pytest.approx(np.exp(-1.5j) / (2j + 1))
+
+
+@pytest.mark.parametrize(
+    "given, kwargs, fragment",
+    [
+        (([1, 2, 3], [1, 1]), {}, "improper"),
+        (([1], []), {}, "den: empty"),
+        (([0, 0], [1, 1]), {}, "num: the polynomial is all zeros"),
+        (([1], [1, float("nan")]), {}, "finite"),
+        (([1], [2]), {}, "static gain"),
+        (([1], [1, 1]), {"delay": -1}, "delay"),
+        (([1], [1, 1]), {"delay": float("inf")}, "delay"),
+        (control.tf([[[1], [1]]], [[[1, 1], [1, 2]]]), {}, "SISO"),
+        (control.tf([1], [1, 1], 0.1), {}, "continuous-time"),
+        (42, {}, "cannot use"),
+        ((["a"], [1, 1]), {}, "num: coefficients must be numbers"),
+    ],
+)
+def test_bad_plants_give_one_line_errors(given, kwargs, fragment):
+    with pytest.raises(ValueError) as info:
+        as_plant(given, **kwargs)
+    assert fragment in str(info.value)
+    assert "\n" not in str(info.value)
