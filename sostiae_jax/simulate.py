@@ -104,23 +104,45 @@ def closed_loop_rows(loop: LoopArrays, gains: jax.Array):
     return m, x0, y_row
 
 
-def step_response(loop: LoopArrays, gains: jax.Array, n_steps: int) -> jax.Array:
+def _powers(ad: jax.Array, bd: jax.Array, block: int):
+    """``ad^j`` and ``sum_{i<j} ad^i bd`` for ``j = 0..block-1`` by doubling (log2(block) steps)."""
+    ns = ad.shape[0]
+    powers = jnp.eye(ns)[None]
+    offsets = jnp.zeros((1, ns))
+    step_a, step_b = ad, bd
+    while powers.shape[0] < block:
+        # x_{j+m} = ad^m x_j + (offset after m steps): append the shifted copy of what we have
+        powers = jnp.concatenate([powers, jnp.einsum("ij,kjl->kil", step_a, powers)])
+        offsets = jnp.concatenate([offsets, offsets @ step_a.T + step_b])
+        step_a, step_b = step_a @ step_a, step_a @ step_b + step_b
+    return powers[:block], offsets[:block], step_a, step_b
+
+
+def step_response(loop: LoopArrays, gains: jax.Array, n_steps: int, block: int = 32) -> jax.Array:
     """Unit-step response ``y`` at ``t = 0, h, ..., n_steps h`` (no dead time), ``(n_steps+1,)``.
 
     ``y[0]`` is ``y(0+)`` (non-zero for a biproper loop), as in ``control.step_response``.
+    The recursion ``x[k+1] = Ad x[k] + Bd`` is run in blocks of ``block`` (a power of two) steps:
+    a scan over block starts with ``Ad^block``, then one matrix product gives every sample
+    in every block, ``y[b block + j] = C Ad^j x[b block] + C sum_{i<j} Ad^i Bd``. That keeps the
+    sequential part ``block`` times shorter, which is what costs on a CPU.
     """
     m, x0, y_row = closed_loop_rows(loop, gains)
     ns = x0.shape[0]
     transition = expm(m * loop.h)
     ad, bd = transition[:ns, :ns], transition[:ns, ns]
+    powers, offsets, ad_block, bd_block = _powers(ad, bd, block)
+    n_blocks = -(-(n_steps + 1) // block)
 
     def body(x, _):
-        y = y_row[:ns] @ x + y_row[ns]
-        x_next = jnp.clip(ad @ x + bd, -STATE_CLIP, STATE_CLIP)
-        return x_next, y
+        return jnp.clip(ad_block @ x + bd_block, -STATE_CLIP, STATE_CLIP), x
 
-    x_last, ys = jax.lax.scan(body, x0, None, length=n_steps)
-    return jnp.concatenate([ys, (y_row[:ns] @ x_last + y_row[ns])[None]])
+    _, starts = jax.lax.scan(body, x0, None, length=n_blocks)
+    c_row = y_row[:ns]
+    gains_per_offset = jnp.einsum("i,jik->jk", c_row, powers)  # (block, ns): C Ad^j
+    constant = offsets @ c_row + y_row[ns]  # (block,)
+    y = starts @ gains_per_offset.T + constant  # (n_blocks, block)
+    return y.reshape(-1)[: n_steps + 1]
 
 
 def _delay_rows(loop: LoopArrays, gains: jax.Array):
