@@ -1,13 +1,14 @@
-"""JAX set-up done once at import: 64-bit floats and one CPU device per core.
-
-``--xla_force_host_platform_device_count`` is only added when the user has not set it and JAX
-has not started yet, so the batch can be sharded over every core (see :mod:`sostiae_jax.shard`).
-Set ``SOSTIAE_JAX_CPU_DEVICES=1`` to opt out.
+"""JAX set-up done once at import: 64-bit floats and a persistent compilation cache.
 
 Compiles of the tuner take seconds on a CPU, so unless the user has configured JAX's persistent
 compilation cache, it is kept in ``$SOSTIAE_JAX_CACHE_DIR`` (default
-``~/.cache/sostiae-jax/xla``); a second command-line run then starts in well under a second.
+``~/.cache/sostiae-jax/xla``); a second command-line run then skips most compiles.
 Set ``SOSTIAE_JAX_CACHE_DIR=""`` to turn it off.
+
+Several CPU devices are *not* forced by default: one XLA CPU computation already uses more than
+one core, and on a 2-core machine two forced host devices running at once were seen to deadlock
+with jax 0.10 (see ``benchmarks/README.md``). ``SOSTIAE_JAX_CPU_DEVICES=N`` asks for N host
+devices (it sets ``--xla_force_host_platform_device_count`` if ``XLA_FLAGS`` does not already).
 """
 
 from __future__ import annotations
@@ -16,14 +17,11 @@ import os
 
 
 def configure_jax() -> None:
+    """Apply the settings above; safe to call more than once."""
     flags = os.environ.get("XLA_FLAGS", "")
     wanted = os.environ.get("SOSTIAE_JAX_CPU_DEVICES")
-    if "xla_force_host_platform_device_count" not in flags:
-        count = int(wanted) if wanted else (os.cpu_count() or 1)
-        if count > 1:
-            os.environ["XLA_FLAGS"] = (
-                f"{flags} --xla_force_host_platform_device_count={count}".strip()
-            )
+    if wanted and "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={int(wanted)}"
     import jax
 
     jax.config.update("jax_enable_x64", True)

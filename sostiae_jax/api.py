@@ -711,10 +711,9 @@ def tune_batch(
     ``i * n_specs + j`` is plant ``i`` with spec ``j``. ``structure``, ``tf``, ``delays`` and
     ``names`` take one value or one per plant. Other arguments as :func:`tune`.
 
-    >>> batch = tune_batch([([1], [1, 1]), ([1], [1, 2, 1])], ts=[2.5, 5.0], po=1.0,
-    ...                    starts=4)  # doctest: +SKIP
-    >>> len(batch), batch.kp.shape                                      # doctest: +SKIP
-    (4, (4,))
+    >>> batch = tune_batch([([1], [1, 1]), ([1], [1, 2, 1])], ts=2.5, po=[1.0, 5.0])
+    >>> len(batch), batch.kp.shape, [r.po for r in batch]
+    (4, (4,), [1.0, 5.0, 1.0, 5.0])
     """
     if isinstance(plants, str | Plant | control.TransferFunction | control.StateSpace) or (
         isinstance(plants, tuple) and len(plants) == 2 and np.ndim(plants[0]) == 1

@@ -86,9 +86,11 @@ class TuneResult:
     ``inf``. ``poles`` are the closed-loop poles (with a dead time: of its Pade stand-in).
 
     >>> from sostiae_jax import tune
-    >>> r = tune("1/(s+1)^3", ts=2.5, po=1.0)   # doctest: +SKIP
-    >>> round(r.kp, 3), r.status.label          # doctest: +SKIP
-    (2.865, 'successful')
+    >>> r = tune("1/(s+1)^3", ts=2.5, po=1.0)
+    >>> round(r.kp, 3), r.status.label, r.controller().den[0][0].tolist()
+    (2.865, 'successful', [1.0, 0.0])
+    >>> sorted(r.to_dict())[:4]
+    ['delay', 'dt', 'iae', 'iterations']
     """
 
     plant: Plant
