@@ -337,7 +337,12 @@ def _closed_loop_matrices(loop: LoopArrays, gains: jax.Array) -> jax.Array:
     def one(single_loop, g):
         m, x0, _ = closed_loop_rows(single_loop, g)
         ns = x0.shape[0]
-        return m[:ns, :ns]
+        a = m[:ns, :ns]
+        # With Ki = 0 the integrator state feeds nothing: its eigenvalue 0 is not a pole of the
+        # loop (python-control's minreal cancels it), so give it a harmless -1 instead.
+        xi = ns - 2
+        decoupled = a.at[xi].set(-jnp.eye(ns)[xi])
+        return jnp.where(g[1] == 0.0, decoupled, a)
 
     return jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, 0))(loop, gains)
 
@@ -491,15 +496,18 @@ def _result(item: _Prepared, gains, theta, objective, y_padded, matrix, n_pad, s
     y_target, _ = _target_on(case, grid, grid.n_steps)
     # plant states, the integrator and (PIDF) the filter; padding and unused states are decoupled
     n = item.stand_in[0].shape[0]
-    keep = list(range(n)) + [n_pad] + ([n_pad + 1] if case.structure == "PIDF" else [])
+    keep = list(range(n)) + ([n_pad] if gains[1] != 0.0 else [])
+    keep += [n_pad + 1] if case.structure == "PIDF" else []
     a_cl = matrix[np.ix_(keep, keep)]
     poles = np.linalg.eigvals(a_cl)
     stable = bool(np.all(poles.real < 0.0))
     iae = float(np.trapezoid(np.abs(1.0 - y), t))
     if stable:
-        info = _step_info(y, t, has_integral=float(gains[1]) > 0.0)
+        info = _step_info(y, t, _dc_gain(case.plant, float(gains[0]), float(gains[1])))
         at_cap = np.any((theta >= item.upper * (1 - 1e-9)) & (item.upper > item.lower))
         status = Status.GAIN_AT_UPPER_BOUND if at_cap else Status.SUCCESSFUL
+        if not np.any(gains != 0.0):
+            status = Status.ZERO_GAINS
     else:
         info = {"SettlingTime": math.inf, "Overshoot": math.inf, "RiseTime": math.inf}
         status = Status.NO_STABLE_SOLUTION
@@ -530,15 +538,30 @@ def _result(item: _Prepared, gains, theta, objective, y_padded, matrix, n_pad, s
     )
 
 
-def _step_info(y: np.ndarray, t: np.ndarray, has_integral: bool) -> dict[str, float]:
+def _dc_gain(plant: Plant, kp: float, ki: float) -> float:
+    """Closed-loop DC gain ``L(0)/(1 + L(0))`` of a stable loop: 1 with any integrator in C or G."""
+    if ki > 0.0 or plant.den[-1] == 0.0:
+        return 1.0
+    loop_gain = kp * plant.num[-1] / plant.den[-1]
+    return float(loop_gain / (1.0 + loop_gain))
+
+
+def _step_info(y: np.ndarray, t: np.ndarray, final: float) -> dict[str, float]:
     """MATLAB ``stepinfo`` figures (2 % band) by ``control.step_info``.
 
-    The final value is the closed loop's DC gain, as ``stepinfo(sys)`` uses: exactly 1 for a
-    stable unit-feedback loop with integral action (Ki > 0), else the settled last sample.
+    ``final`` is the closed loop's DC gain, as ``stepinfo(sys)`` uses. A loop that has not
+    reached the band (or 90 % of the final value) within the horizon reports ``inf``, never NaN.
     """
-    final = 1.0 if has_integral else float(y[-1])
-    info = control.step_info(y, t, yfinal=final, SettlingTimeThreshold=0.02)
-    return {k: float(info[k]) for k in ("SettlingTime", "Overshoot", "RiseTime")}
+    if final == 0.0:  # no control at all: the response never rises
+        return {"SettlingTime": math.inf, "Overshoot": 0.0, "RiseTime": math.inf}
+    try:
+        info = control.step_info(y, t, yfinal=final, SettlingTimeThreshold=0.02)
+    except (IndexError, ValueError):  # python-control fails on a response that never rises
+        return {"SettlingTime": math.inf, "Overshoot": 0.0, "RiseTime": math.inf}
+    return {
+        k: float(info[k]) if math.isfinite(float(info[k])) else math.inf
+        for k in ("SettlingTime", "Overshoot", "RiseTime")
+    }
 
 
 def tune_cases(

@@ -102,12 +102,19 @@ def _build_parser() -> argparse.ArgumentParser:
 
     reproduce = commands.add_parser(
         "reproduce",
-        help="reproduce the paper's Table 1 and Figures 1-3",
-        description="Tune the paper's plants, print Table 1 beside the paper's, write CSV + PNG.",
+        help="reproduce the paper and run the experiments",
+        description="Table 1 and Figures 1-3, Astrom's benchmark, a design grid, a plant family "
+        "against SIMC and a sampled target; prints the tables, writes CSV and PNG files.",
     )
     reproduce.add_argument("--out", default="results", help="output folder (default ./results)")
     reproduce.add_argument("--quick", action="store_true", help="fewer starts (for tests)")
     reproduce.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    reproduce.add_argument(
+        "--only",
+        nargs="+",
+        metavar="NAME",
+        help="run only these experiments (table1 astrom design_grid plant_family user_target)",
+    )
     return parser
 
 
@@ -259,9 +266,11 @@ def _command_tune_batch(args: argparse.Namespace) -> int:
 
 
 def _command_reproduce(args: argparse.Namespace) -> int:
+    from .experiments import EXPERIMENTS
     from .reproduce import run
 
-    run(args.out, quick=args.quick, progress=not args.no_progress)
+    only = tuple(args.only) if args.only else EXPERIMENTS
+    run(args.out, quick=args.quick, progress=not args.no_progress, only=only)
     return EXIT_OK
 
 

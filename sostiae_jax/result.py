@@ -34,11 +34,15 @@ class Status(enum.IntEnum):
       beyond it (raise ``upper``).
     - ``NO_STABLE_SOLUTION``: no start reached a stable closed loop; the gains returned are the
       best unstable point and must not be used.
+    - ``ZERO_GAINS``: the best stable point has every gain zero, so the "controller" does nothing
+      (for example a plant of negative gain, which non-negative gains cannot control: negate the
+      plant, or widen the bounds).
     """
 
     SUCCESSFUL = 0
     GAIN_AT_UPPER_BOUND = 1
     NO_STABLE_SOLUTION = 2
+    ZERO_GAINS = 3
 
     @property
     def label(self) -> str:

@@ -67,15 +67,23 @@ def controller_tf(kp: float, ki: float, kd: float, structure: str, tf: float = 0
     """The controller as a ``control.TransferFunction``.
 
     PI: ``(Kp s + Ki)/s``; PID: ``(Kd s^2 + Kp s + Ki)/s``;
-    PIDF: ``((Kp Tf + Kd) s^2 + (Kp + Ki Tf) s + Ki) / (Tf s^2 + s)``.
+    PIDF: ``((Kp Tf + Kd) s^2 + (Kp + Ki Tf) s + Ki) / (Tf s^2 + s)``. With ``Ki = 0`` the
+    integrator is left out (``Kp``, ``Kd s + Kp``, ``((Kp Tf + Kd) s + Kp)/(Tf s + 1)``), so the
+    closed loop has no spurious pole at 0.
 
     >>> print(controller_tf(2.0, 1.0, 0.5, "PID").num[0][0].tolist())
     [0.5, 2.0, 1.0]
     """
+    if structure not in _MODES:
+        raise ValueError(f"structure={structure!r}: choose one of {', '.join(STRUCTURES)}")
+    if ki == 0.0:
+        if structure == "PI":
+            return control.tf([kp], [1.0])
+        if structure == "PID":
+            return control.tf([kd, kp], [1.0])
+        return control.tf([kp * tf + kd, kp], [tf, 1.0])
     if structure == "PI":
         return control.tf([kp, ki], [1.0, 0.0])
     if structure == "PID":
         return control.tf([kd, kp, ki], [1.0, 0.0])
-    if structure == "PIDF":
-        return control.tf([kp * tf + kd, kp + ki * tf, ki], [tf, 1.0, 0.0])
-    raise ValueError(f"structure={structure!r}: choose one of {', '.join(STRUCTURES)}")
+    return control.tf([kp * tf + kd, kp + ki * tf, ki], [tf, 1.0, 0.0])

@@ -14,11 +14,13 @@ S = control.tf("s")
 
 
 def controller(kp, ki, kd, structure, tf=0.0):
+    """C(s); with Ki = 0 the integrator is left out (a P/PD controller has no pole at 0)."""
+    integral = ki / S if ki != 0.0 else 0.0
     if structure == "PI":
-        return kp + ki / S
+        return kp + integral
     if structure == "PID":
-        return kp + ki / S + kd * S
-    return kp + ki / S + kd * S / (tf * S + 1)
+        return kp + integral + kd * S
+    return kp + integral + kd * S / (tf * S + 1)
 
 
 def rk4_delay_response(num, den, delay, kp, ki, kd, t_end, h=1e-3):

@@ -155,12 +155,20 @@ def test_exports(paper_batch):
     assert '"status": "successful"' in paper_batch[0].to_json()
 
 
-def test_negative_gain_plant_reports_no_stable_solution():
+def test_negative_gain_plant_reports_zero_gains():
+    # non-negative gains cannot control -1/(s+1)^3: the best stable point is no control at all
     result = sj.tune(([-1], [1, 3, 3, 1]), 2.5, 1.0)
+    assert result.stable and (result.kp, result.ki, result.kd) == (0.0, 0.0, 0.0)
+    assert result.status == sj.Status.ZERO_GAINS
+
+
+def test_unstable_negative_gain_plant_reports_no_stable_solution():
+    result = sj.tune(([-1], [1, 1, -2]), 2.5, 1.0)
     assert not result.stable
     assert result.status == sj.Status.NO_STABLE_SOLUTION
     assert result.settling_time == math.inf
     assert result.to_dict()["settling_time"] is None
+    assert result.max_pole_real > 0
 
 
 @pytest.mark.parametrize(

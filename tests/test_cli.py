@@ -110,18 +110,3 @@ def test_console_script_help_and_errors_have_no_traceback():
         timeout=120,
     )
     assert run.returncode == 0 and run.stdout.startswith("sostiae-jax ")
-
-
-def test_reproduce_quick_writes_table_and_figures(tmp_path, capsys):
-    assert main(["reproduce", "--out", str(tmp_path), "--quick", "--no-progress"]) == 0
-    out = capsys.readouterr().out
-    assert "| 1/(s+1)^3 | sostiae-jax | 2.86" in out
-    for name in ("table1.csv", "figure1.png", "figure2.png", "figure3.png"):
-        assert (tmp_path / name).stat().st_size > 0
-    rows = list(csv.DictReader(io.StringIO((tmp_path / "table1.csv").read_text())))
-    ours = [r for r in rows if r["method"] == "sostiae-jax"]
-    for row, iae in zip(ours, (0.8696, 0.8803, 0.9555), strict=True):
-        assert float(row["iae"]) == pytest.approx(iae, rel=0.005)
-    pidtune = [r for r in rows if r["method"] == "paper pidtune"]
-    for row in pidtune:
-        assert float(row["iae"]) == pytest.approx(float(row["paper_iae"]), rel=0.005)

@@ -1,0 +1,17 @@
+"""Run the 'plant_family' experiment alone: `python experiments/plant_family.py [--out DIR] [--quick]`.
+
+The code lives in `sostiae_jax.experiments.plant_family` so that `sostiae-jax reproduce` can run it
+after a plain `pip install`.
+"""
+
+import argparse
+
+from sostiae_jax.experiments import plant_family
+
+parser = argparse.ArgumentParser(description=(plant_family.__doc__ or "").splitlines()[0])
+parser.add_argument("--out", default="results", help="output folder (default ./results)")
+parser.add_argument("--quick", action="store_true", help="the small form the tests run")
+args = parser.parse_args()
+summary = plant_family.run(args.out, quick=args.quick)
+print(summary["text"])
+print("wrote", ", ".join(summary["files"]))

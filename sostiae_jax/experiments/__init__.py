@@ -1,0 +1,9 @@
+"""The experiments behind ``sostiae-jax reproduce``; each module has ``run(out_dir, quick)``.
+
+``table1`` (the paper's Table 1 and Figures 1-3), ``astrom`` (PI on 1/(s+1)^3 against
+Astrom's benchmark), ``design_grid`` (Ts x PO heatmaps), ``plant_family`` (a test batch in the
+style of Astrom and Hagglund 2004, against SIMC) and ``user_target`` (a target given as samples).
+Each writes CSV and PNG files to its output folder and returns a summary dict.
+"""
+
+EXPERIMENTS = ("table1", "astrom", "design_grid", "plant_family", "user_target")

@@ -1,0 +1,88 @@
+"""`sostiae-jax reproduce --quick`: each experiment in its small form, against the paper."""
+
+import csv
+import io
+import math
+
+import pytest
+
+from sostiae_jax.cli import main
+from sostiae_jax.reproduce import run
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    return out, run(str(out), quick=True, progress=False)
+
+
+def test_every_experiment_writes_its_files(quick):
+    out, summaries = quick
+    assert set(summaries) == {"table1", "astrom", "design_grid", "plant_family", "user_target"}
+    for summary in summaries.values():
+        for path in summary["files"]:
+            assert (out / path.split("/")[-1]).stat().st_size > 0
+
+
+def test_table1_within_the_core_tolerances(quick, paper_numbers):
+    _, summaries = quick
+    rows = summaries["table1"]["rows"]
+    ours = [r for r in rows if r["method"] == "sostiae-jax"]
+    published = [r for r in paper_numbers["table1"] if r["method"] == "SOSTIAE"]
+    for row, paper in zip(ours, published, strict=True):
+        assert row["kp"] == pytest.approx(paper["kp"], rel=0.01)
+        assert row["iae"] == pytest.approx(paper["iae"], rel=0.005)
+    for row in (r for r in rows if r["method"] == "paper pidtune"):
+        assert row["iae"] == pytest.approx(row["paper_iae"], rel=0.005)
+
+
+def test_astrom_zero_overshoot_design(quick):
+    _, summaries = quick
+    zero = summaries["astrom"]["zero_overshoot"]
+    assert zero is not None and zero.overshoot < 0.1
+    assert zero.settling_time <= 6.82 * 1.1
+
+
+def test_astrom_published_rows_are_measured_and_flagged(quick, paper_numbers):
+    _, summaries = quick
+    rows = {r["method"]: r for r in summaries["astrom"]["rows"]}
+    reference = {
+        r["method"]: r for r in paper_numbers["astrom_comparison_pi_on_1_over_(s+1)^3"]["rows"]
+    }
+    astrom = rows["Astrom et al., Ms = 1.6"]
+    assert astrom["iae"] == pytest.approx(reference["Astrom et al., Ms = 1.6"]["iae"], rel=0.005)
+    # re-simulated: Ts 10.46, PO 11.67 (the paper's 8.12 / 8.80 are not this loop's figures)
+    assert astrom["settling_time"] == pytest.approx(10.46, abs=0.02)
+    assert astrom["overshoot"] == pytest.approx(11.67, abs=0.05)
+    assert "differs" in astrom["note"]
+    assert rows["paper SOSTIAE, closest to Astrom"]["note"] == "agrees"
+    assert rows["Ziegler-Nichols"]["iae"] == pytest.approx(4.85, abs=0.01)
+
+
+def test_design_grid_and_family(quick):
+    _, summaries = quick
+    grid = summaries["design_grid"]["rows"]
+    assert len(grid) == 48 and all(r["stable"] for r in grid)
+    family = summaries["plant_family"]["rows"]
+    assert all(r["status"] in ("successful", "gain_at_upper_bound") for r in family)
+    for row in family:
+        assert math.isfinite(row["iae"])
+        if row["simc_iae"] is not None:
+            assert math.isfinite(row["simc_iae"])
+
+
+def test_user_target(quick):
+    _, summaries = quick
+    result = summaries["user_target"]["result"]
+    assert result.stable and result.objective < 1.0
+
+
+def test_reproduce_command_line_runs_one_experiment(tmp_path, capsys):
+    assert (
+        main(["reproduce", "--out", str(tmp_path), "--quick", "--no-progress", "--only", "table1"])
+        == 0
+    )
+    assert "| 1/(s+1)^3 | sostiae-jax | 2.86" in capsys.readouterr().out
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "table1.csv").read_text())))
+    assert len(rows) == 9
+    assert main(["reproduce", "--only", "nope"]) == 2
