@@ -1,7 +1,7 @@
-"""Run the 'design_grid' experiment alone: `python experiments/design_grid.py [--out DIR] [--quick]`.
+"""Run one experiment alone: python experiments/design_grid.py [--out DIR] [--quick].
 
-The code lives in `sostiae_jax.experiments.design_grid` so that `sostiae-jax reproduce` can run it
-after a plain `pip install`.
+It calls `sostiae_jax.experiments.design_grid`, so that `sostiae-jax reproduce` can run the same
+code after a plain `pip install`.
 """
 
 import argparse

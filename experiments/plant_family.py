@@ -1,7 +1,7 @@
-"""Run the 'plant_family' experiment alone: `python experiments/plant_family.py [--out DIR] [--quick]`.
+"""Run one experiment alone: python experiments/plant_family.py [--out DIR] [--quick].
 
-The code lives in `sostiae_jax.experiments.plant_family` so that `sostiae-jax reproduce` can run it
-after a plain `pip install`.
+It calls `sostiae_jax.experiments.plant_family`, so that `sostiae-jax reproduce` can run the same
+code after a plain `pip install`.
 """
 
 import argparse

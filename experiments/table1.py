@@ -1,7 +1,7 @@
-"""Run the 'table1' experiment alone: `python experiments/table1.py [--out DIR] [--quick]`.
+"""Run one experiment alone: python experiments/table1.py [--out DIR] [--quick].
 
-The code lives in `sostiae_jax.experiments.table1` so that `sostiae-jax reproduce` can run it
-after a plain `pip install`.
+It calls `sostiae_jax.experiments.table1`, so that `sostiae-jax reproduce` can run the same
+code after a plain `pip install`.
 """
 
 import argparse

@@ -75,6 +75,7 @@ def _row(method: str, result, spec: str, published=None) -> dict[str, Any]:
 def run(out_dir: str = "results", quick: bool = False) -> dict[str, Any]:
     """Sweep, select, evaluate the published rows; write ``astrom.csv``, ``astrom_grid.csv``
     and ``astrom.png``. Returns ``{"rows", "zero_overshoot", "closest", "files", "text"}``."""
+    os.makedirs(out_dir, exist_ok=True)
     ts_values, po_values = _grid(quick)
     ts, po = np.meshgrid(ts_values, po_values)
     sweep = tune_batch(PLANT, ts, po, "PI", **search_options(quick))

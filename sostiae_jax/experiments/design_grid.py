@@ -30,6 +30,7 @@ def _axes(quick: bool) -> tuple[np.ndarray, np.ndarray]:
 def run(out_dir: str = "results", quick: bool = False) -> dict[str, Any]:
     """Tune the grid (20 x 20 per plant; 4 x 4 when ``quick``); write ``design_grid.csv``,
     ``design_grid_<n>.png`` per plant and ``design_grid_achieved.png``."""
+    os.makedirs(out_dir, exist_ok=True)
     ts_axis, po_axis = _axes(quick)
     ts, po = np.meshgrid(ts_axis, po_axis)  # rows: PO, columns: Ts
     plants = [(num, den) for _, num, den in PAPER_PLANTS]

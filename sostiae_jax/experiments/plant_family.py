@@ -49,6 +49,7 @@ def _spec(plant) -> float:
 
 def run(out_dir: str = "results", quick: bool = False) -> dict[str, Any]:
     """Tune the family and SIMC; write ``plant_family.csv`` and ``plant_family.png``."""
+    os.makedirs(out_dir, exist_ok=True)
     items = family(quick)
     cases = [make_case(plant, _spec(plant), 2.0, "PI", name=name) for name, plant in items]
     ours = tune_cases(cases)

@@ -132,6 +132,7 @@ def run(out_dir: str = "results", quick: bool = False) -> dict[str, Any]:
 
     ``quick`` uses 4 starts instead of 8. Returns ``{"rows", "files", "text"}``.
     """
+    os.makedirs(out_dir, exist_ok=True)
     rows = table1(**search_options(quick))
     files = [write_csv(os.path.join(out_dir, "table1.csv"), rows), *_figures(rows, out_dir)]
     text = (

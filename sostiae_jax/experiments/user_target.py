@@ -27,6 +27,7 @@ def measured_target(horizon: float = 15.0, seed: int = 0) -> tuple[np.ndarray, n
 
 def run(out_dir: str = "results", quick: bool = False) -> dict[str, Any]:
     """Tune; write ``user_target.csv`` and ``user_target.png``."""
+    os.makedirs(out_dir, exist_ok=True)
     t, y = measured_target()
     result = tune("exp(-0.5*s)/(s+1)^2", structure="PI", target=(t, y), **search_options(quick))
     rows = [
