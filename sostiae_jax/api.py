@@ -569,14 +569,14 @@ def tune_cases(
     options: TuneOptions | None = None,
     *,
     progress: bool = False,
-    on_chunk: Callable[[int, list[TuneResult]], None] | None = None,
+    on_chunk: Callable[[list[int], list[TuneResult]], None] | None = None,
 ) -> BatchResult:
     """Tune validated :class:`Case` objects, batching them into as few compiled calls as possible.
 
     Cases are grouped by kernel (with or without dead time) and run in chunks of
-    ``options.chunk_size``. ``on_chunk(first_index, results)`` is called after each chunk, in case
-    order within a group, so a caller can write finished rows as they come. Returns the results in
-    the order of ``cases``.
+    ``options.chunk_size``. ``on_chunk(indices, results)`` is called after each chunk with the
+    indices (into ``cases``) it finished, so a caller can write finished rows as they come.
+    Returns the results in the order of ``cases``.
     """
     options = options or TuneOptions()
     prepared = [_prepare(case, options) for case in cases]
@@ -600,7 +600,7 @@ def tune_cases(
             for index, result in zip(chunk, chunk_results, strict=True):
                 results[index] = result
             if on_chunk is not None:
-                on_chunk(chunk[0], chunk_results)
+                on_chunk(chunk, chunk_results)
             if bar is not None:
                 bar.update(len(chunk))
     finally:

@@ -10,11 +10,11 @@ import argparse
 import csv
 import json
 import math
-import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from typing import Any
+
+from .sweep import ResultStore
 
 __all__ = ["main", "parse_coefficients", "read_cases_csv"]
 
@@ -41,20 +41,28 @@ def parse_coefficients(text: str, name: str) -> list[float]:
 
 
 def _tuning_options(args: argparse.Namespace) -> dict[str, Any]:
-    return {
-        "starts": args.starts,
-        "iterations": args.iterations,
-        "seed": args.seed,
-    }
+    values = {"starts": args.starts, "iterations": args.iterations, "seed": args.seed}
+    return {k: v for k, v in values.items() if v is not None}
 
 
-def _add_search_options(parser: argparse.ArgumentParser) -> None:
+def _add_search_options(parser: argparse.ArgumentParser, defaults: bool = True) -> None:
+    """--starts/--iterations/--seed; with ``defaults=False`` unset ones stay None (the config's)."""
     group = parser.add_argument_group("search")
-    group.add_argument("--starts", type=int, default=8, help="starts per case (default 8)")
     group.add_argument(
-        "--iterations", type=int, default=200, help="Adam steps on the search grid (default 200)"
+        "--starts", type=int, default=8 if defaults else None, help="starts per case (default 8)"
     )
-    group.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
+    group.add_argument(
+        "--iterations",
+        type=int,
+        default=200 if defaults else None,
+        help="Adam steps on the search grid (default 200)",
+    )
+    group.add_argument(
+        "--seed",
+        type=int,
+        default=0 if defaults else None,
+        help="seed of the random starts (default 0)",
+    )
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -98,7 +106,32 @@ def _build_parser() -> argparse.ArgumentParser:
         help="stop at the first bad row instead of reporting it and going on",
     )
     batch.add_argument("--progress", action="store_true", help="show a progress bar on stderr")
+    batch.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run: keep the rows already in -o",
+    )
     _add_search_options(batch)
+
+    sweep = commands.add_parser(
+        "sweep",
+        help="tune plants x structures x a Ts/PO grid from a TOML file",
+        description="Results are written after every chunk (atomically), so an interrupted "
+        "sweep keeps what it finished; --resume continues it without repeating rows.",
+    )
+    sweep.add_argument("config", help="TOML file (see sostiae_jax.sweep for the format)")
+    sweep.add_argument("-o", "--output", help="results CSV (default: 'output' in the config)")
+    sweep.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
+    sweep.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_search_options(sweep, defaults=False)
+
+    plot = commands.add_parser(
+        "plot",
+        help="figures from a results CSV",
+        description="Achieved vs requested Ts and PO, and heatmaps.",
+    )
+    plot.add_argument("results", help="a CSV from tune-batch or sweep")
+    plot.add_argument("--out", default="figures", help="output folder (default ./figures)")
 
     reproduce = commands.add_parser(
         "reproduce",
@@ -205,19 +238,6 @@ def _number(text: str, name: str) -> float:
         raise CliError(f"{name}: {text!r} is not a number") from None
 
 
-def _write_atomic(path: str, text: str) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".sostiae-", suffix=".csv")
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8", newline="") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise
-
-
 def _command_tune_batch(args: argparse.Namespace) -> int:
     from .api import TuneOptions, tune_cases
     from .result import RESULT_KEYS
@@ -236,33 +256,82 @@ def _command_tune_batch(args: argparse.Namespace) -> int:
         raise CliError(bad[0])
     for message in bad:
         print(f"sostiae-jax: warning: {message}; row skipped", file=sys.stderr)
-    good = [c for c in cases if c is not None]
-    results = (
-        iter(tune_cases(good, TuneOptions(**_tuning_options(args)), progress=args.progress))
-        if good
-        else iter(())
-    )
     input_columns = [c for c in INPUT_COLUMNS if any(c in row for row in rows)]
     extra = [k for k in RESULT_KEYS if k not in input_columns]
-    fieldnames = input_columns + extra + ["error"]
-    lines: list[dict[str, Any]] = []
-    for row, case, message in zip(rows, cases, errors, strict=True):
-        out: dict[str, Any] = {c: row.get(c, "") for c in input_columns}
-        if case is not None:
-            record = next(results).to_dict()
-            out.update({k: ("" if record[k] is None else record[k]) for k in extra})
-            out["error"] = ""
+    fieldnames = ["case", *input_columns, *extra, "error"]
+
+    def record(index: int, result: Any | None) -> dict[str, Any]:
+        out: dict[str, Any] = {"case": index, **{c: rows[index].get(c, "") for c in input_columns}}
+        if result is None:
+            out.update({k: "" for k in extra}, status="invalid_input", error=errors[index])
         else:
-            out.update({k: "" for k in extra})
-            out["status"] = "invalid_input"
-            out["error"] = message
-        lines.append(out)
-    buffer = _csv_text(fieldnames, lines)
-    if args.output == "-":
-        sys.stdout.write(buffer)
-    else:
-        _write_atomic(args.output, buffer)
+            values = result.to_dict()
+            out.update({k: ("" if values[k] is None else values[k]) for k in extra}, error="")
+        return out
+
+    store = ResultStore(args.output, fieldnames, resume=args.resume) if args.output != "-" else None
+    done = store.done if store is not None else set()
+    lines: dict[int, dict[str, Any]] = {}
+    bad_rows = [record(i, None) for i, c in enumerate(cases) if c is None and i not in done]
+    if store is not None and bad_rows:
+        store.add(bad_rows)
+    lines.update({int(r["case"]): r for r in bad_rows})
+    todo = [i for i, c in enumerate(cases) if c is not None and i not in done]
+
+    def finished(indices: list[int], results: list[Any]) -> None:
+        new = [record(todo[i], r) for i, r in zip(indices, results, strict=True)]
+        lines.update({int(r["case"]): r for r in new})
+        if store is not None:
+            store.add(new)
+
+    if todo:
+        tune_cases(
+            [cases[i] for i in todo],
+            TuneOptions(**_tuning_options(args)),
+            progress=args.progress,
+            on_chunk=finished,
+        )
+    if store is None:
+        sys.stdout.write(_csv_text(fieldnames, [lines[i] for i in sorted(lines)]))
     return EXIT_OK if not bad else 1
+
+
+def _command_sweep(args: argparse.Namespace) -> int:
+    from .api import TuneOptions, tune_cases
+    from .result import RESULT_KEYS
+    from .sweep import load_sweep
+
+    cases, descriptions, options, output = load_sweep(args.config)
+    output = args.output or output
+    if not output:
+        raise CliError("output: give -o RESULTS.csv or 'output = ...' in the config")
+    settings = {**options, **{k: v for k, v in _tuning_options(args).items() if v is not None}}
+    keys = [k for k in RESULT_KEYS if k not in ("name", "structure", "ts", "po")]
+    store = ResultStore(
+        output, ["case", "name", "structure", "ts", "po", *keys], resume=args.resume
+    )
+    todo = [i for i in range(len(cases)) if i not in store.done]
+    if not todo:
+        print(f"sostiae-jax: {output}: all {len(cases)} cases are done", file=sys.stderr)
+        return EXIT_OK
+
+    def finished(indices: list[int], results: list[Any]) -> None:
+        rows = []
+        for i, result in zip(indices, results, strict=True):
+            values = result.to_dict()
+            rows.append({**descriptions[todo[i]], **{k: values[k] for k in keys}})
+        store.add(rows)
+
+    tune_cases(
+        [cases[i] for i in todo],
+        TuneOptions(**settings),
+        progress=not args.no_progress,
+        on_chunk=finished,
+    )
+    print(
+        f"sostiae-jax: wrote {len(store.rows)} of {len(cases)} cases to {output}", file=sys.stderr
+    )
+    return EXIT_OK
 
 
 def _command_reproduce(args: argparse.Namespace) -> int:
@@ -271,6 +340,14 @@ def _command_reproduce(args: argparse.Namespace) -> int:
 
     only = tuple(args.only) if args.only else EXPERIMENTS
     run(args.out, quick=args.quick, progress=not args.no_progress, only=only)
+    return EXIT_OK
+
+
+def _command_plot(args: argparse.Namespace) -> int:
+    from .sweep import plot_results
+
+    for path in plot_results(args.results, args.out):
+        print(path)
     return EXIT_OK
 
 
@@ -298,6 +375,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "tune": _command_tune,
         "tune-batch": _command_tune_batch,
         "reproduce": _command_reproduce,
+        "sweep": _command_sweep,
+        "plot": _command_plot,
     }
     try:
         return handlers[args.command](args)

@@ -110,3 +110,18 @@ def test_console_script_help_and_errors_have_no_traceback():
         timeout=120,
     )
     assert run.returncode == 0 and run.stdout.startswith("sostiae-jax ")
+
+
+def test_tune_batch_resume_fills_in_missing_rows(tmp_path):
+    cases = tmp_path / "cases.csv"
+    cases.write_text("num,den,ts,po\n1,1 3 3 1,2.5,1\n1,1 2 1,2.5,1\n1,1 1,2.5,1\n")
+    output = tmp_path / "results.csv"
+    assert main(["tune-batch", str(cases), "-o", str(output)]) == 0
+    lines = output.read_text().splitlines()
+    output.write_text("\n".join(lines[:2]) + "\n")  # as if stopped after the first row
+    assert main(["tune-batch", str(cases), "-o", str(output)]) == 2  # exists: needs --resume
+    assert main(["tune-batch", str(cases), "-o", str(output), "--resume"]) == 0
+    rows = list(csv.DictReader(io.StringIO(output.read_text())))
+    assert [r["case"] for r in rows] == ["0", "1", "2"]
+    first = next(csv.DictReader(io.StringIO("\n".join(lines[:2]))))
+    assert rows[0]["kp"] == first["kp"]  # the kept row is read back, not recomputed
