@@ -23,9 +23,17 @@ import numpy as np
 
 from . import plant as plant_module
 from .grid import Grid, reporting_grid, search_grid
-from .optimize import CaseArrays, objective_values, search, simulate_batch
+from .optimize import (
+    CaseArrays,
+    SensitivityArrays,
+    projected_bfgs,
+    search,
+    simulate_batch,
+    value_and_grad_batch,
+)
 from .plant import Plant, PlantLike, as_plant
 from .result import BatchResult, Status, TuneResult
+from .robustness import margins, nyquist_stable
 from .simulate import LoopArrays, closed_loop_rows, trapezoid_weights
 from .structures import derivative_mode, validate_structure
 from .target import resample_target, target_response
@@ -48,6 +56,12 @@ DEFAULT_UPPER_THETA = 100.0
 #: Order of the Pade stand-in of a dead time, used for the pole check only (the response itself is
 #: simulated with the exact delay).
 PADE_ORDER = 8
+#: Frequencies (log-spaced over 1e-2/Ts .. 1e2/Ts) and weight of the Ms penalty (see
+#: :class:`~sostiae_jax.optimize.SensitivityArrays`); the penalty is per second of horizon.
+MS_POINTS = 300
+MS_PENALTY = 1e4
+#: A result whose Ms exceeds ``ms_max`` by more than this fraction gets ``MS_LIMIT_EXCEEDED``.
+MS_TOLERANCE = 0.01
 
 
 @dataclass(frozen=True)
@@ -60,8 +74,8 @@ class TuneOptions:
       iterations: projected Adam steps on the search grid.
       learning_rate: peak Adam step in normalised units (cosine decay to 1 %).
       search_steps: steps of the coarse search grid over the horizon.
-      polish_iterations: Adam steps on the reporting grid from the selected point (0 disables).
-      polish_learning_rate: peak step of the polish.
+      polish_iterations: projected BFGS steps on the reporting grid from the selected point
+        (0 disables); each is one batched evaluation of the objective and its gradient.
       seed: seed of the random starts; the same seed gives the same results.
       chunk_size: cases per compiled batch (bounds memory).
     """
@@ -70,8 +84,7 @@ class TuneOptions:
     iterations: int = 200
     learning_rate: float = 0.1
     search_steps: int = 500
-    polish_iterations: int = 100
-    polish_learning_rate: float = 0.01
+    polish_iterations: int = 40
     seed: int = 0
     chunk_size: int = 256
 
@@ -82,7 +95,7 @@ class TuneOptions:
                 raise ValueError(f"{name}={value!r}: must be a positive integer")
         if not isinstance(self.polish_iterations, int | np.integer) or self.polish_iterations < 0:
             raise ValueError(f"polish_iterations={self.polish_iterations!r}: must be an int >= 0")
-        for name in ("learning_rate", "polish_learning_rate"):
+        for name in ("learning_rate",):
             value = getattr(self, name)
             if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"{name}={value!r}: must be a positive number")
@@ -107,6 +120,7 @@ class Case:
     lower: tuple[float, float, float] | None = None
     upper: tuple[float, float, float] | None = None
     name: str = ""
+    ms_max: float | None = None
 
     @property
     def horizon(self) -> float:
@@ -140,8 +154,16 @@ def make_case(
     lower: Any = None,
     upper: Any = None,
     name: str = "",
+    ms_max: float | None = None,
 ) -> Case:
     """Validate one case (see :func:`tune` for the arguments); raises a one-line ``ValueError``."""
+    if ms_max is not None:
+        try:
+            ms_max = float(ms_max)
+        except (TypeError, ValueError):
+            raise ValueError(f"ms_max={ms_max!r}: give a number > 1, e.g. ms_max=1.6") from None
+        if not math.isfinite(ms_max) or ms_max <= 1.0:
+            raise ValueError(f"ms_max={ms_max!r}: Ms is always >= 1; give a limit > 1, e.g. 1.6")
     plant_obj = as_plant(plant, delay=delay, name=name)
     structure, tf_value = validate_structure(structure, plant_obj, tf)
     target_arrays = None
@@ -181,6 +203,7 @@ def make_case(
         lower_b,
         upper_b,
         name or plant_obj.name,
+        ms_max,
     )
 
 
@@ -325,8 +348,23 @@ def _case_arrays(items, grid_of, n_plant, n_steps) -> CaseArrays:
         *[_target_on(item.case, grid_of(item), n_steps) for item in items], strict=True
     )
     scale = np.stack([item.scale for item in items])
+    omega = np.stack([np.logspace(-2.0, 2.0, MS_POINTS) / item.case.ts for item in items])
+    sensitivity = SensitivityArrays(
+        omega=jnp.asarray(omega),
+        plant=jnp.asarray(
+            np.stack(
+                [i.case.plant.frequency_response(w) for i, w in zip(items, omega, strict=True)]
+            )
+        ),
+        ms_max=jnp.asarray(np.array([item.case.ms_max or 0.0 for item in items])),
+        weight=jnp.asarray(np.array([MS_PENALTY * item.case.horizon for item in items])),
+    )
     return CaseArrays(
-        loop, jnp.asarray(np.stack(targets)), jnp.asarray(np.stack(weights)), jnp.asarray(scale)
+        loop,
+        jnp.asarray(np.stack(targets)),
+        jnp.asarray(np.stack(weights)),
+        jnp.asarray(scale),
+        sensitivity,
     )
 
 
@@ -434,19 +472,17 @@ def _search_chunk(chunk: _Chunk, options: TuneOptions) -> np.ndarray:
     pick = np.where(any_stable, ranked.argmin(axis=1), finite.argmin(axis=1))
     chosen = candidates[np.arange(size), pick]
     if options.polish_iterations > 0:
-        polished = search(
-            chunk.report_cases,
-            jnp.asarray(chosen[:, None, :]),
-            chunk.lower,
-            chunk.upper,
-            options.polish_learning_rate,
-            chunk.n_report,
-            chunk.ring,
-            options.polish_iterations,
-        )
-        polished_theta = np.asarray(polished.best_theta)[:, 0]
-        keep = (_max_real_of(chunk, polished_theta[:, None, :])[:, 0] < 0.0) | ~any_stable
-        chosen = np.where(keep[:, None], polished_theta, chosen)
+
+        def evaluate(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            values, grads = value_and_grad_batch(
+                chunk.report_cases, jnp.asarray(theta[:, None, :]), chunk.n_report, chunk.ring
+            )
+            return np.asarray(values)[:, 0], np.asarray(grads)[:, 0]
+
+        lower, upper = np.asarray(chunk.lower)[:, 0], np.asarray(chunk.upper)[:, 0]
+        polished, _ = projected_bfgs(evaluate, chosen, lower, upper, options.polish_iterations)
+        keep = (_max_real_of(chunk, polished[:, None, :])[:, 0] < 0.0) | ~any_stable
+        chosen = np.where(keep[:, None], polished, chosen)
     return chosen
 
 
@@ -456,11 +492,6 @@ def _report_chunk(chunk: _Chunk, theta: np.ndarray, starts: int, iterations: int
     y = np.asarray(
         simulate_batch(chunk.report_cases, jnp.asarray(final_gains), chunk.n_report, chunk.ring)
     )
-    objective = np.asarray(
-        objective_values(
-            chunk.report_cases, jnp.asarray(theta[:, None, :]), chunk.n_report, chunk.ring
-        )
-    )[:, 0]
     matrices = np.asarray(
         _closed_loop_matrices(chunk.stand_in, jnp.asarray(final_gains[:, None, :]))
     )
@@ -469,7 +500,6 @@ def _report_chunk(chunk: _Chunk, theta: np.ndarray, starts: int, iterations: int
             item,
             final_gains[i],
             theta[i],
-            objective[i],
             y[i],
             matrices[i, 0],
             chunk.n_stand_in,
@@ -488,41 +518,47 @@ def _run_chunk(items: list[_Prepared], options: TuneOptions) -> list[TuneResult]
     )
 
 
-def _result(item: _Prepared, gains, theta, objective, y_padded, matrix, n_pad, starts, iterations):
+def _result(item: _Prepared, gains, theta, y_padded, matrix, n_pad, starts, iterations):
     case = item.case
     grid = item.report
     t = np.arange(grid.n_steps + 1) * grid.dt
     y = np.asarray(y_padded[: grid.n_steps + 1])
     y_target, _ = _target_on(case, grid, grid.n_steps)
+    kp, ki = float(gains[0]), float(gains[1])
+    kd = float(gains[2]) if case.structure != "PI" else 0.0
     # plant states, the integrator and (PIDF) the filter; padding and unused states are decoupled
     n = item.stand_in[0].shape[0]
-    keep = list(range(n)) + ([n_pad] if gains[1] != 0.0 else [])
+    keep = list(range(n)) + ([n_pad] if ki != 0.0 else [])
     keep += [n_pad + 1] if case.structure == "PIDF" else []
-    a_cl = matrix[np.ix_(keep, keep)]
-    poles = np.linalg.eigvals(a_cl)
+    poles = np.linalg.eigvals(matrix[np.ix_(keep, keep)])
     stable = bool(np.all(poles.real < 0.0))
-    iae = float(np.trapezoid(np.abs(1.0 - y), t))
+    if case.plant.delay > 0.0:
+        # decide on the exact delay where the Nyquist test is conclusive, not on the stand-in
+        exact = nyquist_stable(case.plant, kp, ki, kd, case.structure, case.tf, case.ts)
+        stable = stable if exact is None else exact
+    robust = margins(case.plant, kp, ki, kd, case.structure, case.tf, case.ts)
     if stable:
-        info = _step_info(y, t, _dc_gain(case.plant, float(gains[0]), float(gains[1])))
+        info = _step_info(y, t, _dc_gain(case.plant, kp, ki))
         at_cap = np.any((theta >= item.upper * (1 - 1e-9)) & (item.upper > item.lower))
         status = Status.GAIN_AT_UPPER_BOUND if at_cap else Status.SUCCESSFUL
+        if case.ms_max is not None and robust.ms > case.ms_max * (1.0 + MS_TOLERANCE):
+            status = Status.MS_LIMIT_EXCEEDED
         if not np.any(gains != 0.0):
             status = Status.ZERO_GAINS
     else:
         info = {"SettlingTime": math.inf, "Overshoot": math.inf, "RiseTime": math.inf}
         status = Status.NO_STABLE_SOLUTION
-    kd = float(gains[2]) if case.structure != "PI" else 0.0
     return TuneResult(
         plant=case.plant,
         structure=case.structure,
         ts=case.ts,
         po=case.po,
-        kp=float(gains[0]),
-        ki=float(gains[1]),
+        kp=kp,
+        ki=ki,
         kd=kd,
         tf=case.tf,
-        objective=float(objective),
-        iae=iae,
+        objective=float(np.trapezoid(np.abs(y_target - y), t)),
+        iae=float(np.trapezoid(np.abs(1.0 - y), t)),
         settling_time=float(info["SettlingTime"]),
         overshoot=float(info["Overshoot"]),
         rise_time=float(info["RiseTime"]),
@@ -535,6 +571,8 @@ def _result(item: _Prepared, gains, theta, objective, y_padded, matrix, n_pad, s
         t=t,
         y=y,
         y_target=y_target,
+        margins=robust,
+        ms_max=case.ms_max,
     )
 
 
@@ -555,7 +593,8 @@ def _step_info(y: np.ndarray, t: np.ndarray, final: float) -> dict[str, float]:
     if final == 0.0:  # no control at all: the response never rises
         return {"SettlingTime": math.inf, "Overshoot": 0.0, "RiseTime": math.inf}
     try:
-        info = control.step_info(y, t, yfinal=final, SettlingTimeThreshold=0.02)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            info = control.step_info(y, t, yfinal=final, SettlingTimeThreshold=0.02)
     except (IndexError, ValueError):  # python-control fails on a response that never rises
         return {"SettlingTime": math.inf, "Overshoot": 0.0, "RiseTime": math.inf}
     return {
@@ -661,6 +700,7 @@ def tune(
     lower: Any = None,
     upper: Any = None,
     name: str = "",
+    ms_max: float | None = None,
     **options: Any,
 ) -> TuneResult:
     """Tune one PI/PID/PIDF controller the SOSTIAE way (paper eqs. 1-4).
@@ -680,6 +720,9 @@ def tune(
       target: ``(t, y)`` arrays of a target response instead of ``ts``/``po``.
       lower, upper: absolute gain bounds ``(Kp, Ki, Kd)``; default 0 and a cap of 100 in the
         normalised units of :func:`gain_scale`.
+      ms_max: an upper limit on the maximum sensitivity ``max |1/(1 + C G)|`` (exact delay),
+        enforced by a penalty on 300 frequencies; a result above it by more than 1 % gets the
+        status ``ms_limit_exceeded``.
       **options: fields of :class:`TuneOptions` (``starts``, ``iterations``, ``seed``, ...).
 
     Returns:
@@ -700,6 +743,7 @@ def tune(
         lower=lower,
         upper=upper,
         name=name,
+        ms_max=ms_max,
     )
     return tune_cases([case], TuneOptions(**options))[0]
 
@@ -724,6 +768,7 @@ def tune_batch(
     names: Sequence[str] | None = None,
     lower: Any = None,
     upper: Any = None,
+    ms_max: float | None = None,
     progress: bool = False,
     **options: Any,
 ) -> BatchResult:
@@ -758,7 +803,7 @@ def tune_batch(
     delay_list = _as_list(delays, count, "delays")
     name_list = _as_list(names if names is not None else "", count, "names")
     cases = [
-        make_case(p, t, o, s, tf=f, delay=d, lower=lower, upper=upper, name=n)
+        make_case(p, t, o, s, tf=f, delay=d, lower=lower, upper=upper, name=n, ms_max=ms_max)
         for p, s, f, d, n in zip(plants, structures, tfs, delay_list, name_list, strict=True)
         for t, o in specs
     ]

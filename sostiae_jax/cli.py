@@ -89,6 +89,9 @@ def _build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--po", type=float, required=True, help="target overshoot, percent [0, 100)")
     tune.add_argument("--structure", default="PID", help="PI, PID (ideal) or PIDF (default PID)")
     tune.add_argument("--tf", type=float, default=None, help="PIDF derivative filter constant, s")
+    tune.add_argument(
+        "--ms-max", type=float, default=None, help="limit on the maximum sensitivity, e.g. 1.6"
+    )
     tune.add_argument("--json", action="store_true", help="print one JSON object")
     _add_search_options(tune)
 
@@ -96,7 +99,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "tune-batch",
         help="tune every row of a CSV file in one batched call",
         description="CSV columns: num, den (space-separated, highest power first), delay, ts, po, "
-        "structure, optional tf and name. One output row per input row, in order.",
+        "structure, optional tf, ms_max and name. One output row per input row, in order.",
     )
     batch.add_argument("cases", help="input CSV file ('-' for stdin)")
     batch.add_argument("-o", "--output", default="-", help="output CSV file (default stdout)")
@@ -175,6 +178,7 @@ def _command_tune(args: argparse.Namespace) -> int:
         args.structure,
         tf=args.tf,
         delay=args.delay,
+        ms_max=args.ms_max,
         **_tuning_options(args),
     )
     record = result.to_dict()
@@ -185,7 +189,7 @@ def _command_tune(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-INPUT_COLUMNS = ("num", "den", "delay", "ts", "po", "structure", "tf", "name")
+INPUT_COLUMNS = ("num", "den", "delay", "ts", "po", "structure", "tf", "ms_max", "name")
 
 
 def read_cases_csv(text: str):
@@ -212,8 +216,8 @@ def read_cases_csv(text: str):
         try:
             if None in raw:
                 raise CliError("more fields than the header has columns")
-            delay = float(row["delay"]) if row.get("delay") else None
-            tf = float(row["tf"]) if row.get("tf") else None
+            delay = _number(row["delay"], "delay") if row.get("delay") else None
+            tf = _number(row["tf"], "tf") if row.get("tf") else None
             case = make_case(
                 (parse_coefficients(row["num"], "num"), parse_coefficients(row["den"], "den")),
                 _number(row["ts"], "ts"),
@@ -222,6 +226,7 @@ def read_cases_csv(text: str):
                 tf=tf,
                 delay=delay,
                 name=row.get("name", ""),
+                ms_max=_number(row["ms_max"], "ms_max") if row.get("ms_max") else None,
             )
             cases.append(case)
             errors.append("")

@@ -12,16 +12,27 @@ point it has visited, so a start that wanders into an unstable region loses noth
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from .simulate import LoopArrays, delay_step_response, step_response
 
-__all__ = ["CaseArrays", "SearchOutput", "objective_values", "search", "simulate_batch"]
+__all__ = [
+    "CaseArrays",
+    "SensitivityArrays",
+    "SearchOutput",
+    "objective_values",
+    "search",
+    "simulate_batch",
+    "value_and_grad_batch",
+    "projected_bfgs",
+]
 
 #: Responses are clipped to +-Y_CLIP inside the objective so that it stays finite.
 Y_CLIP = 1e6
@@ -34,6 +45,21 @@ class CaseArrays(NamedTuple):
     target: jax.Array  # (B, N+1) target response on the grid
     weights: jax.Array  # (B, N+1) trapezoid weights (zero past each case's horizon)
     scale: jax.Array  # (B, 3) gains = theta * scale
+    sensitivity: SensitivityArrays  # the Ms limit (disabled where ms_max = 0)
+
+
+class SensitivityArrays(NamedTuple):
+    """An optional limit on the maximum sensitivity ``Ms = max |1/(1 + C G)|``, per case.
+
+    ``plant`` holds ``G(jw) e^{-jwL}`` (exact delay) on the frequencies ``omega``, both
+    ``(B, K)``; ``ms_max`` is ``(B,)``, 0 where there is no limit; ``weight`` ``(B,)`` scales the
+    penalty ``weight * sum_k relu(|S(jw_k)| - ms_max)^2`` added to the objective.
+    """
+
+    omega: jax.Array
+    plant: jax.Array
+    ms_max: jax.Array
+    weight: jax.Array
 
 
 class SearchOutput(NamedTuple):
@@ -51,20 +77,34 @@ def _response(loop: LoopArrays, gains, n_steps: int, ring: int):
     return delay_step_response(loop, gains, n_steps, ring)
 
 
-def _case_objective(loop, target, weights, scale, theta, n_steps: int, ring: int):
-    """eq. (4): trapezoidal IAE between the target and the response, for one case and start."""
+def _ms_penalty(loop: LoopArrays, sensitivity: SensitivityArrays, gains):
+    """Penalty on ``|S(jw)|`` above ``ms_max`` (zero where there is no limit)."""
+    kp, ki, kd = gains[0], gains[1], gains[2]
+    s = 1j * sensitivity.omega
+    tf = jnp.where(loop.filtered > 0, loop.tf, 1.0)
+    controller = kp + ki / s + loop.ideal * kd * s + loop.filtered * kd * s / (tf * s + 1.0)
+    magnitude = jnp.abs(1.0 / (1.0 + controller * sensitivity.plant))
+    excess = jnp.maximum(magnitude - sensitivity.ms_max, 0.0)
+    penalty = sensitivity.weight * jnp.sum(jnp.where(jnp.isfinite(excess), excess, 0.0) ** 2)
+    return jnp.where(sensitivity.ms_max > 0, penalty, 0.0)
+
+
+def _case_objective(loop, target, weights, scale, sensitivity, theta, n_steps: int, ring: int):
+    """eq. (4): trapezoidal IAE between the target and the response, for one case and start,
+    plus the Ms penalty where a limit is set."""
     y = _response(loop, theta * scale, n_steps, ring)
     y = jnp.clip(y, -Y_CLIP, Y_CLIP)
-    return jnp.sum(weights * jnp.abs(target - y))
+    return jnp.sum(weights * jnp.abs(target - y)) + _ms_penalty(loop, sensitivity, theta * scale)
 
 
 def _batched_objective(cases: CaseArrays, theta, n_steps: int, ring: int):
     """Objective for theta ``(B, S, 3)``; returns ``(B, S)``."""
     per_start = jax.vmap(
-        partial(_case_objective, n_steps=n_steps, ring=ring), in_axes=(None, None, None, None, 0)
+        partial(_case_objective, n_steps=n_steps, ring=ring),
+        in_axes=(None, None, None, None, None, 0),
     )
-    per_case = jax.vmap(per_start, in_axes=(0, 0, 0, 0, 0))
-    return per_case(cases.loop, cases.target, cases.weights, cases.scale, theta)
+    per_case = jax.vmap(per_start, in_axes=(0, 0, 0, 0, 0, 0))
+    return per_case(cases.loop, cases.target, cases.weights, cases.scale, cases.sensitivity, theta)
 
 
 @partial(jax.jit, static_argnames=("n_steps", "ring"))
@@ -128,3 +168,84 @@ def search(
     best_theta = jnp.where(better[..., None], theta, best_theta)
     best_loss = jnp.where(better, last_loss, best_loss)
     return SearchOutput(best_theta, best_loss, theta, last_loss)
+
+
+@partial(jax.jit, static_argnames=("n_steps", "ring"))
+def value_and_grad_batch(cases: CaseArrays, theta, n_steps: int, ring: int):
+    """The objective and its gradient for theta ``(B, S, 3)`` -> ``((B, S), (B, S, 3))``.
+
+    Each element's objective depends only on its own theta, so the gradient of the sum is the
+    per-element gradient. Non-finite values come back as inf with a zero gradient.
+    """
+
+    def total(th):
+        losses = _batched_objective(cases, th, n_steps, ring)
+        return jnp.sum(jnp.where(jnp.isfinite(losses), losses, 0.0)), losses
+
+    (_, losses), grads = jax.value_and_grad(total, has_aux=True)(theta)
+    bad = ~jnp.isfinite(losses)
+    grads = jnp.where(bad[..., None] | ~jnp.isfinite(grads), 0.0, grads)
+    return jnp.where(bad, jnp.inf, losses), grads
+
+
+def projected_bfgs(
+    evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    theta0: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A batched projected BFGS method with backtracking, one batched evaluation per iteration.
+
+    ``evaluate(theta (B, 3)) -> (f (B,), grad (B, 3))`` evaluates every element at once (a
+    jitted call); the bookkeeping here is NumPy. Gains on a bound whose gradient points outward
+    are held there (the active set); each element keeps its own inverse-Hessian estimate and
+    step length, and stops when its step falls below 1e-10. A trial point is accepted only if
+    it satisfies the Armijo condition, so ``f`` never rises. Returns ``(theta, f)``.
+    """
+    theta = np.clip(np.asarray(theta0, dtype=np.float64), lower, upper)
+    batch = theta.shape[0]
+    f, g = evaluate(theta)
+    inverse = np.broadcast_to(np.eye(3), (batch, 3, 3)).copy()
+    step = np.ones(batch)
+    active = np.isfinite(f)
+    for _ in range(iterations):
+        if not active.any():
+            break
+        pinned = ((theta <= lower) & (g > 0)) | ((theta >= upper) & (g < 0)) | (lower >= upper)
+        free = ~pinned
+        direction = -np.einsum("bij,bj->bi", inverse, g * free) * free
+        slope = np.sum(direction * g, axis=1)
+        reset = slope >= 0
+        if reset.any():
+            inverse[reset] = np.eye(3)
+            direction[reset] = -(g * free)[reset]
+        trial = np.clip(theta + step[:, None] * direction, lower, upper)
+        trial = np.where(active[:, None], trial, theta)
+        f_trial, g_trial = evaluate(trial)
+        moved = trial - theta
+        accept = (
+            active
+            & np.isfinite(f_trial)
+            & (f_trial <= f + 1e-4 * np.sum(g * moved, axis=1))
+            & (f_trial < f)
+        )
+        s_vec = moved
+        y_vec = g_trial - g
+        curvature = np.sum(s_vec * y_vec, axis=1)
+        update = accept & (curvature > 1e-12)
+        if update.any():
+            rho = 1.0 / curvature[update]
+            eye = np.eye(3)
+            left = eye - rho[:, None, None] * s_vec[update][:, :, None] * y_vec[update][:, None, :]
+            right = eye - rho[:, None, None] * y_vec[update][:, :, None] * s_vec[update][:, None, :]
+            inverse[update] = (
+                left @ inverse[update] @ right
+                + rho[:, None, None] * s_vec[update][:, :, None] * s_vec[update][:, None, :]
+            )
+        theta = np.where(accept[:, None], trial, theta)
+        f = np.where(accept, f_trial, f)
+        g = np.where(accept[:, None], g_trial, g)
+        step = np.where(accept, 1.0, step * 0.25)
+        active &= (step > 1e-10) & (np.abs(moved).max(axis=1) > 1e-13) | accept
+    return theta, f

@@ -20,6 +20,7 @@ import control
 import numpy as np
 
 from .plant import Plant
+from .robustness import Margins
 from .structures import controller_tf
 
 __all__ = ["Status", "TuneResult", "BatchResult", "RESULT_KEYS"]
@@ -37,12 +38,15 @@ class Status(enum.IntEnum):
     - ``ZERO_GAINS``: the best stable point has every gain zero, so the "controller" does nothing
       (for example a plant of negative gain, which non-negative gains cannot control: negate the
       plant, or widen the bounds).
+    - ``MS_LIMIT_EXCEEDED``: stable, but the maximum sensitivity exceeds ``ms_max`` by more than
+      1 %: the spec and the limit conflict (ask for a slower Ts or more overshoot).
     """
 
     SUCCESSFUL = 0
     GAIN_AT_UPPER_BOUND = 1
     NO_STABLE_SOLUTION = 2
     ZERO_GAINS = 3
+    MS_LIMIT_EXCEEDED = 4
 
     @property
     def label(self) -> str:
@@ -71,6 +75,10 @@ RESULT_KEYS = (
     "starts",
     "iterations",
     "max_pole_real",
+    "gain_margin",
+    "phase_margin",
+    "delay_margin",
+    "ms",
 )
 
 
@@ -87,14 +95,17 @@ class TuneResult:
     step (the paper's comparison figure); both trapezoidal on the reporting grid ``t``.
     ``settling_time`` (s, 2 % band), ``overshoot`` (%) and ``rise_time`` (s, 10-90 %) follow
     MATLAB ``stepinfo`` as computed by ``control.step_info``; for an unstable result they are
-    ``inf``. ``poles`` are the closed-loop poles (with a dead time: of its Pade stand-in).
+    ``inf``. ``poles`` are the closed-loop poles (with a dead time: of its Pade stand-in; the
+    ``stable`` flag of a dead-time loop is decided on the exact delay by a Nyquist test).
+    ``gain_margin``, ``phase_margin`` (deg), ``delay_margin`` (s) and ``ms`` come from the exact
+    frequency response (see :mod:`sostiae_jax.robustness`).
 
     >>> from sostiae_jax import tune
     >>> r = tune("1/(s+1)^3", ts=2.5, po=1.0)
     >>> round(r.kp, 3), r.status.label, r.controller().den[0][0].tolist()
     (2.865, 'successful', [1.0, 0.0])
     >>> sorted(r.to_dict())[:4]
-    ['delay', 'dt', 'iae', 'iterations']
+    ['delay', 'delay_margin', 'dt', 'gain_margin']
     """
 
     plant: Plant
@@ -119,6 +130,28 @@ class TuneResult:
     t: np.ndarray = field(repr=False)
     y: np.ndarray = field(repr=False)
     y_target: np.ndarray = field(repr=False)
+    margins: Margins | None = field(default=None, repr=False)
+    ms_max: float | None = None
+
+    @property
+    def gain_margin(self) -> float:
+        """Gain margin (linear), on the exact dead time; ``inf`` if the phase never hits -180."""
+        return self.margins.gain_margin if self.margins else math.nan
+
+    @property
+    def phase_margin(self) -> float:
+        """Phase margin in degrees, on the exact dead time."""
+        return self.margins.phase_margin if self.margins else math.nan
+
+    @property
+    def delay_margin(self) -> float:
+        """Extra dead time (s) the loop tolerates: phase margin / gain-crossover frequency."""
+        return self.margins.delay_margin if self.margins else math.nan
+
+    @property
+    def ms(self) -> float:
+        """Maximum sensitivity ``max |1/(1 + L(jw))|`` on the exact dead time."""
+        return self.margins.ms if self.margins else math.nan
 
     @property
     def name(self) -> str:

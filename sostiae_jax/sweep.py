@@ -16,6 +16,7 @@ A sweep config (read with ``tomllib``) names plants, structures and a Ts/PO grid
     delay = 0.0
     structures = ["PI", "PID"]       # or structure = "PID"
     tf = 0.1                         # PIDF only
+    ms_max = 1.6                     # optional limit on the maximum sensitivity
 
 Cases are every plant x structure x Ts x PO, numbered by ``case`` in that order. Results are
 written after every chunk by :class:`ResultStore`, which rewrites the whole CSV to a temporary
@@ -155,6 +156,7 @@ def load_sweep(path: str) -> tuple[list[Case], list[dict[str, Any]], dict[str, A
                             tf=entry.get("tf"),
                             delay=entry.get("delay"),
                             name=name,
+                            ms_max=entry.get("ms_max"),
                         )
                     except ValueError as error:
                         raise ValueError(f"plant {number} ({name}): {error}") from None
