@@ -33,7 +33,7 @@ from .optimize import (
 )
 from .plant import Plant, PlantLike, as_plant
 from .result import BatchResult, Status, TuneResult
-from .robustness import margins, nyquist_stable
+from .robustness import ControlEffort, control_effort, margins, nyquist_stable
 from .simulate import LoopArrays, closed_loop_rows, trapezoid_weights
 from .structures import derivative_mode, validate_structure
 from .target import resample_target, target_response
@@ -537,7 +537,9 @@ def _result(item: _Prepared, gains, theta, y_padded, matrix, n_pad, starts, iter
         exact = nyquist_stable(case.plant, kp, ki, kd, case.structure, case.tf, case.ts)
         stable = stable if exact is None else exact
     robust = margins(case.plant, kp, ki, kd, case.structure, case.tf, case.ts)
+    effort = ControlEffort(math.inf, math.inf)
     if stable:
+        effort = control_effort(t, y, kp, ki, kd, case.structure, case.tf)
         info = _step_info(y, t, _dc_gain(case.plant, kp, ki))
         at_cap = np.any((theta >= item.upper * (1 - 1e-9)) & (item.upper > item.lower))
         status = Status.GAIN_AT_UPPER_BOUND if at_cap else Status.SUCCESSFUL
@@ -573,6 +575,7 @@ def _result(item: _Prepared, gains, theta, y_padded, matrix, n_pad, starts, iter
         y_target=y_target,
         margins=robust,
         ms_max=case.ms_max,
+        effort=effort,
     )
 
 

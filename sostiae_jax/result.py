@@ -20,7 +20,7 @@ import control
 import numpy as np
 
 from .plant import Plant
-from .robustness import Margins
+from .robustness import ControlEffort, Margins
 from .structures import controller_tf
 
 __all__ = ["Status", "TuneResult", "BatchResult", "RESULT_KEYS"]
@@ -79,6 +79,8 @@ RESULT_KEYS = (
     "phase_margin",
     "delay_margin",
     "ms",
+    "peak_control",
+    "control_variation",
 )
 
 
@@ -98,7 +100,9 @@ class TuneResult:
     ``inf``. ``poles`` are the closed-loop poles (with a dead time: of its Pade stand-in; the
     ``stable`` flag of a dead-time loop is decided on the exact delay by a Nyquist test).
     ``gain_margin``, ``phase_margin`` (deg), ``delay_margin`` (s) and ``ms`` come from the exact
-    frequency response (see :mod:`sostiae_jax.robustness`).
+    frequency response (see :mod:`sostiae_jax.robustness`); ``peak_control`` and
+    ``control_variation`` describe ``u(t)`` for the unit step (for ideal PID without the
+    derivative's impulse at t = 0).
 
     >>> from sostiae_jax import tune
     >>> r = tune("1/(s+1)^3", ts=2.5, po=1.0)
@@ -132,6 +136,17 @@ class TuneResult:
     y_target: np.ndarray = field(repr=False)
     margins: Margins | None = field(default=None, repr=False)
     ms_max: float | None = None
+    effort: ControlEffort | None = field(default=None, repr=False)
+
+    @property
+    def peak_control(self) -> float:
+        """Peak ``|u(t)|`` for the unit step (ideal PID: the impulse at t = 0 excluded)."""
+        return self.effort.peak if self.effort else math.nan
+
+    @property
+    def control_variation(self) -> float:
+        """Total variation ``sum |u[k+1] - u[k]|`` of the control signal for the unit step."""
+        return self.effort.total_variation if self.effort else math.nan
 
     @property
     def gain_margin(self) -> float:

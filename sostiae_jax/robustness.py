@@ -13,11 +13,15 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+import scipy.signal
 
 from .plant import Plant
 
 __all__ = [
+    "ControlEffort",
     "Margins",
+    "control_effort",
+    "control_signal",
     "controller_response",
     "loop_response",
     "margins",
@@ -135,3 +139,44 @@ def nyquist_stable(plant: Plant, kp, ki, kd, structure, tf, ts: float) -> bool |
     unstable = int(np.sum(open_loop > eps))
     zeros = unstable - int(round(winding))
     return zeros == 0
+
+
+class ControlEffort(NamedTuple):
+    """Peak ``|u|`` and total variation ``sum |u[k+1] - u[k]|`` of the control signal for the
+    unit step, on the reporting grid. For ideal PID the derivative's impulse at t = 0 (area
+    ``Kd``) is excluded: it has no finite peak."""
+
+    peak: float
+    total_variation: float
+
+
+def control_signal(
+    t: np.ndarray, y: np.ndarray, kp, ki, kd, structure: str, tf: float
+) -> np.ndarray:
+    """``u(t)`` rebuilt from the error ``e = 1 - y`` on the grid ``t``.
+
+    ``u = Kp e + Ki int e`` (trapezoidal) ``+ Kd de/dt`` (ideal PID: central differences, for
+    ``t > 0``) or ``+ (Kd/Tf)(e - xf)`` with ``xf' = (e - xf)/Tf`` integrated exactly for ``e``
+    linear between samples (PIDF; ``t`` must be uniform). ``u[0]`` is ``u(0+)``.
+    """
+    e = 1.0 - np.asarray(y, dtype=np.float64)
+    dt = np.diff(t)
+    integral = np.concatenate([[0.0], np.cumsum(0.5 * (e[1:] + e[:-1]) * dt)])
+    u = kp * e + ki * integral
+    if structure == "PID" and kd != 0.0:
+        u = u + kd * np.gradient(e, t, edge_order=2)
+    elif structure == "PIDF" and kd != 0.0:
+        # the filter starts at rest; over a step of a uniform grid with e linear,
+        # xf[k+1] = a xf[k] + (1 - a) e[k] + (h - Tf (1 - a)) (e[k+1] - e[k]) / h exactly
+        h = float(t[1] - t[0])
+        a = math.exp(-h / tf)
+        drive = (1.0 - a) * e[:-1] + (h - tf * (1.0 - a)) * np.diff(e) / h
+        xf = np.concatenate([[0.0], scipy.signal.lfilter([1.0], [1.0, -a], drive)])
+        u = u + kd / tf * (e - xf)
+    return u
+
+
+def control_effort(t, y, kp, ki, kd, structure, tf) -> ControlEffort:
+    """The :class:`ControlEffort` of a step response (see :func:`control_signal`)."""
+    u = control_signal(t, y, kp, ki, kd, structure, tf)
+    return ControlEffort(float(np.max(np.abs(u))), float(np.sum(np.abs(np.diff(u)))))

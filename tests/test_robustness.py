@@ -81,3 +81,25 @@ def test_ms_limit_is_enforced_on_astroms_benchmark(paper_numbers):
 def test_ms_max_is_validated():
     with pytest.raises(ValueError, match="ms_max"):
         sj.tune("1/(s+1)^3", 8.0, 5.0, "PI", ms_max=0.9)
+
+
+@pytest.mark.parametrize(
+    "structure, gains, tf",
+    [("PI", (0.5, 0.3, 0.0), 0.0), ("PIDF", (2.6, 1.1, 2.4), 0.1)],
+)
+def test_control_effort_matches_python_control(structure, gains, tf):
+    result = sj.evaluate(([1], [1, 3, 3, 1]), *gains, ts=2.5, po=1.0, structure=structure, tf=tf)
+    controller = sj.controller_tf(*gains, structure, tf)
+    _, u = control.step_response(
+        control.feedback(controller, control.tf([1], [1, 3, 3, 1])), result.t
+    )
+    assert result.peak_control == pytest.approx(np.max(np.abs(u)), rel=1e-3)
+    assert result.control_variation == pytest.approx(np.sum(np.abs(np.diff(u))), rel=1e-3)
+
+
+def test_ideal_pid_effort_excludes_the_impulse():
+    # after t = 0, u = Kp e + Ki int e + Kd de/dt; on a relative-degree-3 plant e(0+) = 1 and
+    # de/dt(0+) = -C A B Kd = 0, so u(0+) = Kp, and the impulse Kd delta(t) is left out
+    result = sj.evaluate(([1], [1, 3, 3, 1]), 2.8653, 1.1718, 2.6221, ts=2.5, po=1.0)
+    assert math.isfinite(result.peak_control) and result.peak_control < 10.0
+    assert result.peak_control >= 0.99 * 2.8653
