@@ -27,7 +27,6 @@ __all__ = [
     "CaseArrays",
     "SensitivityArrays",
     "SearchOutput",
-    "objective_values",
     "search",
     "simulate_batch",
     "value_and_grad_batch",
@@ -105,12 +104,6 @@ def _batched_objective(cases: CaseArrays, theta, n_steps: int, ring: int):
     )
     per_case = jax.vmap(per_start, in_axes=(0, 0, 0, 0, 0, 0))
     return per_case(cases.loop, cases.target, cases.weights, cases.scale, cases.sensitivity, theta)
-
-
-@partial(jax.jit, static_argnames=("n_steps", "ring"))
-def objective_values(cases: CaseArrays, theta, n_steps: int, ring: int):
-    """The eq. (4) objective for every (case, start): theta ``(B, S, 3)`` -> ``(B, S)``."""
-    return _batched_objective(cases, theta, n_steps, ring)
 
 
 @partial(jax.jit, static_argnames=("n_steps", "ring"))

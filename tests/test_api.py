@@ -131,9 +131,11 @@ def test_same_seed_same_gains_and_batch_equals_single(paper_batch):
         assert getattr(single, key) == pytest.approx(getattr(batched, key), rel=1e-6)
 
 
-def test_different_seed_reaches_the_same_objective():
-    other = sj.tune(([1], [1, 3, 3, 1]), 2.5, 1.0, seed=7)
-    assert other.objective == pytest.approx(0.12214, rel=0.005)
+def test_different_seed_reaches_the_same_objective(paper_batch):
+    plants = [([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])]
+    other = sj.tune_batch(plants, ts=2.5, po=1.0, seed=7)
+    for mine, theirs in zip(paper_batch, other, strict=True):
+        assert theirs.objective == pytest.approx(mine.objective, rel=0.005)
 
 
 def test_user_target_trajectory_path():
