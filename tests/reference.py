@@ -93,3 +93,20 @@ def independent_figures(num, den, delay, kp, ki, kd, structure, tf, t, y_target,
         "stable": stable,
         "y": y,
     }
+
+
+def independent_figures_of(result):
+    """:func:`independent_figures` for the gains, plant, grid and target of a TuneResult."""
+    plant = result.plant
+    return independent_figures(
+        plant.num,
+        plant.den,
+        plant.delay,
+        result.kp,
+        result.ki,
+        result.kd,
+        result.structure,
+        result.tf,
+        result.t,
+        result.y_target,
+    )

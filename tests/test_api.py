@@ -5,7 +5,7 @@ import math
 import control
 import numpy as np
 import pytest
-from reference import independent_figures
+from reference import independent_figures_of
 
 import sostiae_jax as sj
 
@@ -77,19 +77,7 @@ def family():
 def test_every_figure_agrees_with_python_control(family):
     cases, results = family
     for case, result in zip(cases, results, strict=True):
-        num, den = case.plant.num, case.plant.den
-        ref = independent_figures(
-            num,
-            den,
-            case.plant.delay,
-            result.kp,
-            result.ki,
-            result.kd,
-            result.structure,
-            result.tf,
-            result.t,
-            result.y_target,
-        )
+        ref = independent_figures_of(result)
         label = f"{case.plant.label()} {case.structure}"
         assert result.stable == ref["stable"], label
         assert result.objective == pytest.approx(ref["objective"], rel=0.005), label

@@ -5,7 +5,7 @@ import math
 import control
 import numpy as np
 import pytest
-from reference import independent_figures
+from reference import independent_figures_of
 
 import sostiae_jax as sj
 from sostiae_jax.cli import main
@@ -136,18 +136,7 @@ def test_stress_batch_never_lies(stress):
         else:
             assert result.status == sj.Status.NO_STABLE_SOLUTION
             assert record["settling_time"] is None
-        ref = independent_figures(
-            case.plant.num,
-            case.plant.den,
-            case.plant.delay,
-            result.kp,
-            result.ki,
-            result.kd,
-            result.structure,
-            result.tf,
-            result.t,
-            result.y_target,
-        )
+        ref = independent_figures_of(result)
         assert result.stable == ref["stable"], case.plant.label()
 
 
