@@ -108,8 +108,9 @@ class TuneResult:
     >>> r = tune("1/(s+1)^3", ts=2.5, po=1.0)
     >>> round(r.kp, 3), r.status.label, r.controller().den[0][0].tolist()
     (2.865, 'successful', [1.0, 0.0])
-    >>> sorted(r.to_dict())[:4]
-    ['delay', 'delay_margin', 'dt', 'gain_margin']
+    >>> record = r.to_dict()
+    >>> record["status"], record["stable"], round(record["ms"], 2)
+    ('successful', True, 1.32)
     """
 
     plant: Plant
