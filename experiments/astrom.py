@@ -1,17 +1,9 @@
 """Run one experiment alone: python experiments/astrom.py [--out DIR] [--quick].
 
-It calls `sostiae_jax.experiments.astrom`, so that `sostiae-jax reproduce` can run the same
-code after a plain `pip install`.
+The code is `sostiae_jax.experiments.astrom`, so that `sostiae-jax reproduce` runs the same
+after a plain `pip install`.
 """
 
-import argparse
+from sostiae_jax.experiments import main
 
-from sostiae_jax.experiments import astrom
-
-parser = argparse.ArgumentParser(description=(astrom.__doc__ or "").splitlines()[0])
-parser.add_argument("--out", default="results", help="output folder (default ./results)")
-parser.add_argument("--quick", action="store_true", help="the small form the tests run")
-args = parser.parse_args()
-summary = astrom.run(args.out, quick=args.quick)
-print(summary["text"])
-print("wrote", ", ".join(summary["files"]))
+main("astrom")

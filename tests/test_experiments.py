@@ -86,3 +86,11 @@ def test_reproduce_command_line_runs_one_experiment(tmp_path, capsys):
     rows = list(csv.DictReader(io.StringIO((tmp_path / "table1.csv").read_text())))
     assert len(rows) == 9
     assert main(["reproduce", "--only", "nope"]) == 2
+
+
+def test_an_experiment_runs_alone(tmp_path, capsys):
+    from sostiae_jax.experiments import main as experiment
+
+    experiment("user_target", ["--out", str(tmp_path), "--quick"])
+    assert "User target:" in capsys.readouterr().out
+    assert (tmp_path / "user_target.png").stat().st_size > 0

@@ -7,3 +7,20 @@ Each writes CSV and PNG files to its output folder and returns a summary dict.
 """
 
 EXPERIMENTS = ("table1", "astrom", "design_grid", "plant_family", "user_target")
+
+
+def main(name: str, argv: list[str] | None = None) -> None:
+    """Command line of one experiment: ``python experiments/NAME.py [--out DIR] [--quick]``."""
+    import argparse
+    import importlib
+
+    module = importlib.import_module(f"{__name__}.{name}")
+    parser = argparse.ArgumentParser(
+        prog=f"experiments/{name}.py", description=(module.__doc__ or "").splitlines()[0]
+    )
+    parser.add_argument("--out", default="results", help="output folder (default ./results)")
+    parser.add_argument("--quick", action="store_true", help="the small form the tests run")
+    args = parser.parse_args(argv)
+    summary = module.run(args.out, quick=args.quick)
+    print(summary["text"])
+    print("wrote", ", ".join(summary["files"]))
