@@ -24,12 +24,18 @@ import numpy as np
 from . import plant as plant_module
 from .grid import Grid, reporting_grid, search_grid
 from .optimize import (
+    INNER_ITERATIONS,
+    MODEL_SAMPLES,
+    POLISH_INNER,
+    POLISH_SAMPLES,
     CaseArrays,
     SensitivityArrays,
-    projected_bfgs,
-    search,
+    gauss_newton_step,
+    model_stride,
+    objective_and_jacobian,
+    objective_batch,
+    projected_gauss_newton,
     simulate_batch,
-    value_and_grad_batch,
 )
 from .plant import Plant, PlantLike, as_plant
 from .result import BatchResult, Status, TuneResult
@@ -68,37 +74,40 @@ MS_TOLERANCE = 0.01
 class TuneOptions:
     """Search settings shared by every case of a call (all have sensible defaults).
 
+    Per case: the objective at ``starts`` points on the coarse search grid (the paper's zero
+    start plus ``starts - 1`` drawn log-uniformly in [0.05, 5], normalised gains, from ``seed``);
+    projected Gauss-Newton for the L1 objective from the zero start and the ``refine - 1`` best
+    other points, on the search grid; the best stable result; the same method again on the
+    reporting grid. Defaults were chosen with ``benchmarks/throughput.py`` (quality and speed).
+
     Attributes:
-      starts: starting points per case; the first is the paper's zero start, the rest are drawn
-        log-uniformly in [0.05, 5] (normalised gains) from ``seed``.
-      iterations: projected Adam steps on the search grid.
-      learning_rate: peak Adam step in normalised units (cosine decay to 1 %).
+      starts: points screened per case (the first is the zero start).
+      refine: screened points refined per case, the zero start always among them (at most
+        ``starts``).
+      iterations: most Gauss-Newton iterations on the search grid (one batched evaluation of
+        the objective and its Jacobian each; converged cases stop early).
       search_steps: steps of the coarse search grid over the horizon.
-      polish_iterations: projected BFGS steps on the reporting grid from the selected point
-        (0 disables); each is one batched evaluation of the objective and its gradient.
+      polish_iterations: most Gauss-Newton iterations on the reporting grid from the selected
+        point (0 disables).
       seed: seed of the random starts; the same seed gives the same results.
       chunk_size: cases per compiled batch (bounds memory).
     """
 
-    starts: int = 8
-    iterations: int = 200
-    learning_rate: float = 0.1
-    search_steps: int = 500
-    polish_iterations: int = 40
+    starts: int = 32
+    refine: int = 3
+    iterations: int = 30
+    search_steps: int = 250
+    polish_iterations: int = 10
     seed: int = 0
     chunk_size: int = 256
 
     def __post_init__(self) -> None:
-        for name in ("starts", "iterations", "search_steps", "chunk_size"):
+        for name in ("starts", "refine", "iterations", "search_steps", "chunk_size"):
             value = getattr(self, name)
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"{name}={value!r}: must be a positive integer")
         if not isinstance(self.polish_iterations, int | np.integer) or self.polish_iterations < 0:
             raise ValueError(f"polish_iterations={self.polish_iterations!r}: must be an int >= 0")
-        for name in ("learning_rate",):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"{name}={value!r}: must be a positive number")
         if not isinstance(self.seed, int | np.integer):
             raise ValueError(f"seed={self.seed!r}: must be an integer")
 
@@ -408,6 +417,7 @@ class _Chunk:
     n_report: int
     ring: int
     ring_search: int
+    use_ms: bool
     search_cases: CaseArrays
     report_cases: CaseArrays
     stand_in: LoopArrays
@@ -417,6 +427,7 @@ class _Chunk:
 
 
 def _make_chunk(items: list[_Prepared], chunk_size: int) -> _Chunk:
+    """Pad ``items`` to a fixed-shape batch (a power of two up to ``chunk_size``)."""
     size = max(min(_pow2(len(items)), _pow2(chunk_size)), len(items))
     padded = items + [items[0]] * (size - len(items))
     use_delay = items[0].case.plant.delay > 0.0
@@ -426,6 +437,8 @@ def _make_chunk(items: list[_Prepared], chunk_size: int) -> _Chunk:
     n_report = _bucket(max(item.report.n_steps for item in padded), 256)
     ring = _pow2(max(item.report.delay_steps for item in padded) + 2) if use_delay else 0
     ring_search = _pow2(max(item.search.delay_steps for item in padded) + 2) if use_delay else 0
+    search_cases = _case_arrays(padded, lambda item: item.search, n_plant, n_search)
+    report_cases = _case_arrays(padded, lambda item: item.report, n_plant, n_report)
     return _Chunk(
         items=items,
         size=size,
@@ -434,8 +447,9 @@ def _make_chunk(items: list[_Prepared], chunk_size: int) -> _Chunk:
         n_report=n_report,
         ring=ring,
         ring_search=ring_search,
-        search_cases=_case_arrays(padded, lambda item: item.search, n_plant, n_search),
-        report_cases=_case_arrays(padded, lambda item: item.report, n_plant, n_report),
+        use_ms=any(item.case.ms_max is not None for item in padded),
+        search_cases=search_cases,
+        report_cases=report_cases,
         stand_in=_loop_arrays(padded, lambda item: item.report, n_stand_in, stand_in=True),
         lower=jnp.asarray(np.stack([item.lower for item in padded])[:, None, :]),
         upper=jnp.asarray(np.stack([item.upper for item in padded])[:, None, :]),
@@ -449,38 +463,86 @@ def _max_real_of(chunk: _Chunk, theta: np.ndarray) -> np.ndarray:
     return _max_real(np.asarray(_closed_loop_matrices(chunk.stand_in, gains)))
 
 
-def _search_chunk(chunk: _Chunk, options: TuneOptions) -> np.ndarray:
-    """Search from every start, select the best stable candidate, polish; theta ``(B, 3)``."""
-    size = chunk.size
-    theta0 = jnp.asarray(np.broadcast_to(_start_points(options), (size, options.starts, 3)))
-    out = search(
-        chunk.search_cases,
-        theta0,
-        chunk.lower,
-        chunk.upper,
-        options.learning_rate,
-        chunk.n_search,
-        chunk.ring_search,
-        options.iterations,
-    )
-    candidates = np.concatenate([np.asarray(out.best_theta), np.asarray(out.last_theta)], axis=1)
-    losses = np.concatenate([np.asarray(out.best_loss), np.asarray(out.last_loss)], axis=1)
+def _select_stable(
+    chunk: _Chunk, candidates: np.ndarray, losses: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per case, the candidate ``(B, K, 3)`` of least loss among the stable ones.
+
+    Returns ``(theta (B, 3), any_stable (B,))``; a case with no stable candidate gets its least
+    loss candidate (reported as ``no_stable_solution`` later).
+    """
     stable = _max_real_of(chunk, candidates) < 0.0
     finite = np.where(np.isfinite(losses), losses, np.inf)
     ranked = np.where(stable, finite, np.inf)
     any_stable = np.isfinite(ranked).any(axis=1)
     pick = np.where(any_stable, ranked.argmin(axis=1), finite.argmin(axis=1))
-    chosen = candidates[np.arange(size), pick]
+    return candidates[np.arange(chunk.size), pick], np.asarray(any_stable)
+
+
+def _refine_on(
+    chunk: _Chunk, report: bool, theta: np.ndarray, iterations: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Projected Gauss-Newton from theta ``(G, B, 3)`` on the search or the reporting grid.
+
+    Returns ``(theta (G, B, 3), f (G, B))``.
+    """
+    cases = chunk.report_cases if report else chunk.search_cases
+    n_steps = chunk.n_report if report else chunk.n_search
+    ring = chunk.ring if report else chunk.ring_search
+    groups, size = theta.shape[:2]
+    lower, upper = np.asarray(chunk.lower)[:, 0], np.asarray(chunk.upper)[:, 0]
+    lower_k = np.broadcast_to(lower[None], theta.shape).reshape(-1, 3)
+    upper_k = np.broadcast_to(upper[None], theta.shape).reshape(-1, 3)
+    samples = POLISH_SAMPLES if report else MODEL_SAMPLES
+    inner = POLISH_INNER if report else INNER_ITERATIONS
+    stride = model_stride(n_steps, samples)
+    weights = np.tile(np.asarray(cases.weights).T[::stride] * stride, (1, groups))  # (n, G B)
+
+    def evaluate(points: np.ndarray):
+        lin = objective_and_jacobian(
+            cases,
+            jnp.asarray(points.reshape(groups, size, 3)),
+            n_steps,
+            ring,
+            chunk.use_ms,
+            samples,
+        )
+        step = gauss_newton_step(lin, weights, points, lower_k, upper_k, inner)
+        return np.asarray(lin.f).reshape(-1), step
+
+    flat, f, _ = projected_gauss_newton(
+        evaluate, theta.reshape(-1, 3), lower_k, upper_k, iterations
+    )
+    return flat.reshape(theta.shape), f.reshape(groups, size)
+
+
+def _search_chunk(chunk: _Chunk, options: TuneOptions) -> np.ndarray:
+    """Screen the starts, refine the best, select the best stable, polish; theta ``(B, 3)``."""
+    size = chunk.size
+    starts = _start_points(options)
+    count = starts.shape[0]
+    lower, upper = np.asarray(chunk.lower)[:, 0], np.asarray(chunk.upper)[:, 0]
+    screened = np.clip(starts[:, None, :], lower[None], upper[None])  # (S, B, 3)
+    screen_loss = np.asarray(
+        objective_batch(
+            chunk.search_cases,
+            jnp.asarray(screened),
+            chunk.n_search,
+            chunk.ring_search,
+            chunk.use_ms,
+        )
+    )  # (S, B)
+    refine = min(options.refine, count)
+    best_others = np.argsort(screen_loss[1:], axis=0, kind="stable")[: refine - 1] + 1
+    pick = np.concatenate([np.zeros((1, size), dtype=int), best_others], axis=0)  # (R, B)
+    theta = screened[pick, np.arange(size)[None, :]]  # (R, B, 3)
+    refined, refined_loss = _refine_on(chunk, False, theta, options.iterations)
+    candidates = np.concatenate([refined, screened], axis=0).transpose(1, 0, 2)
+    losses = np.concatenate([refined_loss, screen_loss], axis=0).T
+    chosen, any_stable = _select_stable(chunk, candidates, losses)
     if options.polish_iterations > 0:
-
-        def evaluate(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            values, grads = value_and_grad_batch(
-                chunk.report_cases, jnp.asarray(theta[:, None, :]), chunk.n_report, chunk.ring
-            )
-            return np.asarray(values)[:, 0], np.asarray(grads)[:, 0]
-
-        lower, upper = np.asarray(chunk.lower)[:, 0], np.asarray(chunk.upper)[:, 0]
-        polished, _ = projected_bfgs(evaluate, chosen, lower, upper, options.polish_iterations)
+        polished, _ = _refine_on(chunk, True, chosen[None], options.polish_iterations)
+        polished = polished[0]
         keep = (_max_real_of(chunk, polished[:, None, :])[:, 0] < 0.0) | ~any_stable
         chosen = np.where(keep[:, None], polished, chosen)
     return chosen

@@ -175,7 +175,7 @@ def test_unstable_negative_gain_plant_reports_no_stable_solution():
         ({"ts": 2.5, "po": 1.0, "upper": (1, 1)}, "upper:"),
         ({"ts": 2.5}, "ts, po"),
         ({"ts": 2.5, "po": 1.0, "starts": 0}, "starts="),
-        ({"ts": 2.5, "po": 1.0, "learning_rate": -1.0}, "learning_rate="),
+        ({"ts": 2.5, "po": 1.0, "refine": 0}, "refine="),
     ],
 )
 def test_bad_arguments_give_one_line_errors(kwargs, fragment):
