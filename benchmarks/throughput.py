@@ -1,6 +1,6 @@
 """Throughput of tune_cases against the SciPy port of the paper (benchmarks/baseline.py).
 
-    python benchmarks/throughput.py [--sample 16] [--sizes 1 16 256] [--json out.json]
+    python benchmarks/throughput.py [--sample 16] [--sizes 1 16 256 4096 16384] [--json out.json]
 
 Case set (a): the paper's three plants x an 8 x 11 Ts/PO grid (Ts 1.5..10 s, PO 0.5..20 %),
 the first 256 cases. Case set (b): the plant family of experiments.plant_family (dead time,
@@ -106,6 +106,7 @@ def measure(name: str, cases: list[sj.Case], sample: int, seed: int = 0) -> dict
         "sampled": len(picked),
         "ours_seconds_cold": cold,
         "ours_seconds_warm": warm,
+        "ours_compile_seconds": cold - warm,
         "ours_cases_per_second_warm": len(cases) / warm,
         "ours_cases_per_second_cold": len(cases) / cold,
         "baseline": rows,
@@ -133,7 +134,7 @@ def scaling_one(size: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sample", type=int, default=16)
-    parser.add_argument("--sizes", type=int, nargs="*", default=[1, 16, 256])
+    parser.add_argument("--sizes", type=int, nargs="*", default=[1, 16, 256, 4096, 16384])
     parser.add_argument("--json", default="benchmarks/throughput.json")
     parser.add_argument("--scaling-one", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -161,15 +162,17 @@ def main() -> None:
         json.dump(report, stream, indent=2)
     print(f"machine: {report['machine']}; date {report['date']}\n")
     print(
-        "| set | cases | ours s (compile incl.) | ours s (warm) | ours cases/s | baseline "
-        "s/case | speed-up warm | speed-up cold | vs 3 restarts | quality <= x1.001 | worst gap |"
+        "| set | cases | ours s (compile incl.) | ours s (warm) | compile s | ours cases/s | "
+        "baseline s/case | speed-up warm | speed-up cold | vs 3 restarts | quality <= x1.001 | "
+        "worst gap |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for s in report["sets"]:
         b = s["baseline"][0]
         print(
             f"| {s['set']} | {s['cases']} | {s['ours_seconds_cold']:.1f} | "
-            f"{s['ours_seconds_warm']:.1f} | {s['ours_cases_per_second_warm']:.2f} | "
+            f"{s['ours_seconds_warm']:.1f} | {s['ours_compile_seconds']:.1f} | "
+            f"{s['ours_cases_per_second_warm']:.2f} | "
             f"{b['seconds_per_case']:.3f} | {s['speedup_warm']:.1f}x | {s['speedup_cold']:.1f}x"
             f" | {s['speedup_warm_vs_restarts']:.1f}x | {b['quality_fraction']} | "
             f"{b['worst_relative_gap']:.2e} |"
