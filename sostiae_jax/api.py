@@ -40,7 +40,7 @@ from .optimize import (
 from .plant import Plant, PlantLike, as_plant
 from .result import BatchResult, Status, TuneResult
 from .robustness import ControlEffort, control_effort, margins, nyquist_stable
-from .simulate import LoopArrays, closed_loop_rows, trapezoid_weights
+from .simulate import LoopArrays, closed_loop_rows
 from .structures import derivative_mode, validate_structure
 from .target import resample_target, target_response
 
@@ -97,7 +97,7 @@ class TuneOptions:
     refine: int = 3
     iterations: int = 30
     search_steps: int = 250
-    polish_iterations: int = 10
+    polish_iterations: int = 20
     seed: int = 0
     chunk_size: int = 256
 
@@ -347,7 +347,9 @@ def _target_on(case: Case, grid: Grid, n_steps: int) -> tuple[np.ndarray, np.nda
         y = resample_target(case.target[0], case.target[1], t)
     padded = np.zeros(n_steps + 1)
     padded[: grid.n_steps + 1] = y
-    weights = np.asarray(trapezoid_weights(grid.dt, jnp.asarray(grid.n_steps), n_steps))
+    weights = np.zeros(n_steps + 1)  # trapezoid weights (simulate.trapezoid_weights, in NumPy)
+    weights[: grid.n_steps + 1] = grid.dt
+    weights[0] = weights[grid.n_steps] = 0.5 * grid.dt
     return padded, weights
 
 

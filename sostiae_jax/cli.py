@@ -49,13 +49,16 @@ def _add_search_options(parser: argparse.ArgumentParser, defaults: bool = True) 
     """--starts/--iterations/--seed; with ``defaults=False`` unset ones stay None (the config's)."""
     group = parser.add_argument_group("search")
     group.add_argument(
-        "--starts", type=int, default=8 if defaults else None, help="starts per case (default 8)"
+        "--starts",
+        type=int,
+        default=32 if defaults else None,
+        help="starting points screened per case (default 32)",
     )
     group.add_argument(
         "--iterations",
         type=int,
-        default=200 if defaults else None,
-        help="Adam steps on the search grid (default 200)",
+        default=30 if defaults else None,
+        help="most Gauss-Newton iterations on the search grid (default 30)",
     )
     group.add_argument(
         "--seed",

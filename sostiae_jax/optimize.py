@@ -105,7 +105,7 @@ POLISH_SAMPLES = 1024
 #: Reweighted least-squares solves of the linearised L1 problem per Gauss-Newton step (search,
 #: reporting grid).
 INNER_ITERATIONS = 4
-POLISH_INNER = 8
+POLISH_INNER = 4
 #: Levenberg damping (relative to the diagonal) of those solves.
 DAMPING = 1e-6
 
