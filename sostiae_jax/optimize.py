@@ -1,18 +1,21 @@
-"""The batched search: objective, local models and a projected Levenberg-Marquardt method.
+"""The batched search: the objective, its linearisation and a projected Gauss-Newton method.
 
 The decision variables are normalised gains ``theta``: ``Kp = theta_0 kappa``,
 ``Ki = theta_1 kappa / tau``, ``Kd = theta_2 kappa tau``, with ``kappa = 1/|G(j/tau)|`` and
 ``tau = Ts`` per case (see :func:`sostiae_jax.api.gain_scale`). The paper's time- and gain-scaling
 symmetries make the optimum ``theta`` of order one for any plant.
 
-Work is laid out in *lanes*: one lane is one (case, point) pair and ``owner[k]`` names the case of
-lane ``k``, so a call evaluates any mix of cases and starting points at once. The objective is
-eq. (4), the trapezoidal IAE between the target and the response, plus an optional Ms penalty.
-:func:`objective_and_model` also returns a local quadratic model: the iteratively reweighted
-least-squares majoriser of the L1 objective, from the Jacobian ``dy/dtheta`` by forward
-differences. :func:`projected_levenberg_marquardt` steps on that model, per lane, inside the gain
-bounds. On the paper's plants it reaches the optimum in tens of iterations where projected Adam
-needed hundreds and BFGS stalls at the L1 objective's kinks (``benchmarks/README.md``).
+Work is laid out in *lanes*: a call takes theta ``(G, B, 3)``, ``G`` points for each of the ``B``
+cases of a chunk, and runs all ``G B`` closed loops as one batch (point-major, so targets and
+weights broadcast). The objective is eq. (4), the trapezoidal IAE between the target and the
+response, plus an optional Ms penalty (:func:`objective_batch`).
+:func:`objective_and_jacobian` adds the Jacobian ``dy/dtheta`` by forward differences (four
+points per lane in the same pass); :func:`gauss_newton_step` (NumPy) turns it into a step that
+minimises the linearised L1 objective by iteratively reweighted least squares, with gains on a
+bound held; :func:`projected_gauss_newton` iterates with backtracking, per lane, and never lets the
+objective rise. On the paper's plants it reaches the optimum in about 30 iterations where
+projected Adam needed hundreds and BFGS stalls at the L1 objective's kinks
+(``benchmarks/README.md``).
 """
 
 from __future__ import annotations
