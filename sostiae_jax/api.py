@@ -25,6 +25,7 @@ from . import plant as plant_module
 from .grid import Grid, reporting_grid, search_grid
 from .optimize import (
     INNER_ITERATIONS,
+    MODEL_DTYPE,
     MODEL_SAMPLES,
     POLISH_INNER,
     POLISH_SAMPLES,
@@ -499,6 +500,7 @@ def _refine_on(
     inner = POLISH_INNER if report else INNER_ITERATIONS
     stride = model_stride(n_steps, samples)
     weights = np.tile(np.asarray(cases.weights).T[::stride] * stride, (1, groups))  # (n, G B)
+    weights = weights.astype(MODEL_DTYPE)
 
     def evaluate(points: np.ndarray):
         lin = objective_and_jacobian(

@@ -111,6 +111,8 @@ INNER_ITERATIONS = 4
 POLISH_INNER = 4
 #: Levenberg damping (relative to the diagonal) of those solves.
 DAMPING = 1e-6
+#: Precision of the Gauss-Newton model's grid arrays (the objective itself is always float64).
+MODEL_DTYPE = np.float32
 
 
 def _residuals(cases: CaseArrays, theta, n_steps: int, ring: int, use_ms: bool):
@@ -186,6 +188,7 @@ def objective_and_jacobian(
     jac = jnp.stack([(e0 - err[:, i + 1]) * inv_step[i] for i in range(3)])
     jac_pen = jnp.stack([(pen[:, i + 1] - p0) * inv_step[i] for i in range(3)])
     bad = ~jnp.isfinite(f) | ~jnp.all(jnp.isfinite(grads), axis=-1)
+    e0, jac = e0.astype(MODEL_DTYPE), jac.astype(MODEL_DTYPE)  # the model's precision
     return Linearisation(jnp.where(bad, jnp.inf, f), grads, e0, jac, p0, jac_pen)
 
 
@@ -239,14 +242,15 @@ def gauss_newton_step(
     d = np.zeros_like(theta)
     with np.errstate(all="ignore"):
         for _ in range(inner):
-            r = e - (jac[0] * d[:, 0] + jac[1] * d[:, 1] + jac[2] * d[:, 2])
-            omega = weights / np.maximum(np.abs(r), IRLS_FLOOR)
+            d_model = d.astype(e.dtype)
+            r = e - (jac[0] * d_model[:, 0] + jac[1] * d_model[:, 1] + jac[2] * d_model[:, 2])
+            omega = weights / np.maximum(np.abs(r), e.dtype.type(IRLS_FLOOR))
             weighted = jac * omega
             gram = np.empty((count, 3, 3))
             for i, j in pairs:
                 gram[:, i, j] = gram[:, j, i] = np.einsum("nk,nk->k", weighted[i], jac[j])
             gram += pen_gram
-            rhs = np.einsum("ink,nk->ki", weighted, e) + pen_rhs
+            rhs = np.einsum("ink,nk->ki", weighted, e).astype(np.float64) + pen_rhs
             diag = np.einsum("kii->ki", gram)
             scale = np.maximum(diag, 1e-12 * diag.max(axis=1, keepdims=True) + 1e-300)
             system = gram + DAMPING * scale[:, :, None] * eye
