@@ -672,12 +672,25 @@ def _step_info(y: np.ndarray, t: np.ndarray, final: float) -> dict[str, float]:
     }
 
 
+def _worker_init(environments: Any) -> None:
+    """Give this worker process its own environment (e.g. one GPU) before JAX starts."""
+    import os
+
+    os.environ.update(environments.get())
+
+
+def _worker_chunk(cases: list[Case], options: TuneOptions) -> list[TuneResult]:
+    return _run_chunk([_prepare(case, options) for case in cases], options)
+
+
 def tune_cases(
     cases: Sequence[Case],
     options: TuneOptions | None = None,
     *,
     progress: bool = False,
     on_chunk: Callable[[list[int], list[TuneResult]], None] | None = None,
+    workers: int = 1,
+    worker_env: Sequence[dict[str, str]] | None = None,
 ) -> BatchResult:
     """Tune validated :class:`Case` objects, batching them into as few compiled calls as possible.
 
@@ -685,36 +698,83 @@ def tune_cases(
     ``options.chunk_size``. ``on_chunk(indices, results)`` is called after each chunk with the
     indices (into ``cases``) it finished, so a caller can write finished rows as they come.
     Returns the results in the order of ``cases``.
+
+    ``workers > 1`` tunes chunks in that many fresh processes at once (``spawn``; each compiles
+    its own programs, so this pays off on long runs). The chunk size is then capped so that
+    every worker gets work. ``worker_env``, one mapping per worker, is put into each worker's
+    environment before JAX starts there, e.g. ``[{"CUDA_VISIBLE_DEVICES": str(i)} for i in
+    range(4)]`` to give each worker one GPU; the results are the same as with one process.
     """
     options = options or TuneOptions()
+    if not isinstance(workers, int | np.integer) or workers < 1:
+        raise ValueError(f"workers={workers!r}: must be a positive integer")
+    if worker_env is not None and len(worker_env) != workers:
+        raise ValueError(
+            f"worker_env: give one mapping per worker ({workers}), got {len(worker_env)}"
+        )
     prepared = [_prepare(case, options) for case in cases]
     groups: dict[bool, list[int]] = {}
     for index, item in enumerate(prepared):
         groups.setdefault(item.case.plant.delay > 0.0, []).append(index)
     results: list[TuneResult | None] = [None] * len(prepared)
+    size = options.chunk_size
+    if workers > 1:
+        size = max(1, min(size, -(-len(prepared) // workers)))
     chunks = [
-        indices[start : start + options.chunk_size]
+        indices[start : start + size]
         for indices in groups.values()
-        for start in range(0, len(indices), options.chunk_size)
+        for start in range(0, len(indices), size)
     ]
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(prepared), unit="case", desc="tuning")
+
+    def finished(chunk: list[int], chunk_results: list[TuneResult]) -> None:
+        for index, result in zip(chunk, chunk_results, strict=True):
+            results[index] = result
+        if on_chunk is not None:
+            on_chunk(chunk, chunk_results)
+        if bar is not None:
+            bar.update(len(chunk))
+
     try:
-        for chunk in chunks:
-            chunk_results = _run_chunk([prepared[i] for i in chunk], options)
-            for index, result in zip(chunk, chunk_results, strict=True):
-                results[index] = result
-            if on_chunk is not None:
-                on_chunk(chunk, chunk_results)
-            if bar is not None:
-                bar.update(len(chunk))
+        if workers == 1:
+            for chunk in chunks:
+                finished(chunk, _run_chunk([prepared[i] for i in chunk], options))
+        else:
+            _run_in_workers(chunks, cases, options, workers, worker_env, finished)
     finally:
         if bar is not None:
             bar.close()
     return BatchResult([r for r in results if r is not None])
+
+
+def _run_in_workers(chunks, cases, options, workers, worker_env, finished) -> None:
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    context = multiprocessing.get_context("spawn")
+    environments = context.Queue()
+    for env in worker_env or [{}] * workers:
+        environments.put(dict(env))
+    with ProcessPoolExecutor(
+        workers, mp_context=context, initializer=_worker_init, initargs=(environments,)
+    ) as pool:
+        pending = {
+            pool.submit(_worker_chunk, [cases[i] for i in chunk], options): chunk
+            for chunk in chunks
+        }
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    finished(pending.pop(future), future.result())
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            raise
 
 
 def evaluate(
@@ -839,6 +899,7 @@ def tune_batch(
     upper: Any = None,
     ms_max: float | None = None,
     progress: bool = False,
+    workers: int = 1,
     **options: Any,
 ) -> BatchResult:
     """Tune every plant against every spec in one batched, compiled call.
@@ -846,7 +907,8 @@ def tune_batch(
     ``ts`` and ``po`` are broadcast against each other with NumPy rules (pass a meshgrid for a
     full design grid); the cases are all plants x all specs, plant-major: case
     ``i * n_specs + j`` is plant ``i`` with spec ``j``. ``structure``, ``tf``, ``delays`` and
-    ``names`` take one value or one per plant. Other arguments as :func:`tune`.
+    ``names`` take one value or one per plant. ``workers``: see :func:`tune_cases`. Other
+    arguments as :func:`tune`.
 
     >>> batch = tune_batch([([1], [1, 1]), ([1], [1, 2, 1])], ts=2.5, po=[1.0, 5.0])
     >>> len(batch), batch.kp.shape, [r.po for r in batch]
@@ -876,4 +938,4 @@ def tune_batch(
         for p, s, f, d, n in zip(plants, structures, tfs, delay_list, name_list, strict=True)
         for t, o in specs
     ]
-    return tune_cases(cases, TuneOptions(**options), progress=progress)
+    return tune_cases(cases, TuneOptions(**options), progress=progress, workers=workers)

@@ -66,6 +66,12 @@ def _add_search_options(parser: argparse.ArgumentParser, defaults: bool = True) 
         default=0 if defaults else None,
         help="seed of the random starts (default 0)",
     )
+    group.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes that tune chunks of cases in parallel (default 1)",
+    )
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -298,6 +304,7 @@ def _command_tune_batch(args: argparse.Namespace) -> int:
             TuneOptions(**_tuning_options(args)),
             progress=args.progress,
             on_chunk=finished,
+            workers=args.workers,
         )
     if store is None:
         sys.stdout.write(_csv_text(fieldnames, [lines[i] for i in sorted(lines)]))
@@ -335,6 +342,7 @@ def _command_sweep(args: argparse.Namespace) -> int:
         TuneOptions(**settings),
         progress=not args.no_progress,
         on_chunk=finished,
+        workers=args.workers,
     )
     print(
         f"sostiae-jax: wrote {len(store.rows)} of {len(cases)} cases to {output}", file=sys.stderr

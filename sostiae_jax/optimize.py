@@ -275,8 +275,9 @@ def projected_gauss_newton(
     jitted call). Each lane tries ``clip(theta + alpha step, lower, upper)``; the trial is kept
     only if ``f`` falls (so ``f`` never rises) and then brings the next step with it; otherwise
     ``alpha`` is quartered. ``alpha`` doubles (up to 1) after a success. A lane has converged
-    after ``patience`` tries in a row that gained less than 1e-10 relative; the loop ends when
-    every lane has, or after ``iterations`` evaluations. Returns ``(theta, f, evaluations)``.
+    after ``patience`` tries in a row that gained less than 1e-10 relative and is then frozen (so
+    a lane's result does not depend on the other lanes of its batch); the loop ends when every
+    lane has converged, or after ``iterations`` evaluations. Returns ``(theta, f, evaluations)``.
     """
     theta = np.clip(np.asarray(theta0, dtype=np.float64), lower, upper)
     f, step = evaluate(theta)
@@ -287,7 +288,8 @@ def projected_gauss_newton(
         done = iteration
         trial = np.clip(theta + alpha[:, None] * step, lower, upper)
         f_t, step_t = evaluate(trial)
-        accept = np.isfinite(f_t) & (f_t < f)
+        # a converged lane is frozen, so that every lane's path is independent of its batch
+        accept = np.isfinite(f_t) & (f_t < f) & (stalls < patience)
         gained = accept & (f - f_t > 1e-10 * np.abs(f))
         stalls = np.where(gained, 0, stalls + 1)
         theta = np.where(accept[:, None], trial, theta)
