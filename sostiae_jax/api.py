@@ -348,7 +348,7 @@ def _target_on(case: Case, grid: Grid, n_steps: int) -> tuple[np.ndarray, np.nda
         y = resample_target(case.target[0], case.target[1], t)
     padded = np.zeros(n_steps + 1)
     padded[: grid.n_steps + 1] = y
-    weights = np.zeros(n_steps + 1)  # trapezoid weights (simulate.trapezoid_weights, in NumPy)
+    weights = np.zeros(n_steps + 1)  # trapezoid weights, zero past the case's horizon
     weights[: grid.n_steps + 1] = grid.dt
     weights[0] = weights[grid.n_steps] = 0.5 * grid.dt
     return padded, weights

@@ -38,7 +38,6 @@ __all__ = [
     "closed_loop_rows",
     "step_response",
     "delay_step_response",
-    "trapezoid_weights",
     "STATE_CLIP",
 ]
 
@@ -219,10 +218,3 @@ def delay_step_response(loop: LoopArrays, gains: jax.Array, n_steps: int, ring: 
     w_last = delayed(u_plus, k_last)
     y_last = y_row[:ns] @ (z_last + jnp.where(k_last == m, 1.0, 0.0) * jump) + y_row[ns] * w_last
     return jnp.concatenate([ys, y_last[None]])
-
-
-def trapezoid_weights(h, n_valid: jax.Array, n_steps: int) -> jax.Array:
-    """Trapezoid weights on ``t = 0..n_steps h``, zero past ``n_valid`` steps; ``(n_steps+1,)``."""
-    k = jnp.arange(n_steps + 1)
-    w = jnp.where(k <= n_valid, h, 0.0)
-    return jnp.where((k == 0) | (k == n_valid), 0.5 * h, w)
