@@ -10,30 +10,24 @@ from ._setup import configure_jax
 
 configure_jax()
 
-from .api import (  # noqa: E402
-    Case,
-    TuneOptions,
-    evaluate,
-    evaluate_cases,
-    gain_scale,
-    make_case,
-    tune,
-    tune_batch,
-    tune_cases,
-)
-from .expr import parse_plant_expression  # noqa: E402
+from .api import evaluate, evaluate_cases, tune, tune_batch, tune_cases  # noqa: E402
+from .case import CRITERIA, Case, TuneOptions, gain_scale, make_case  # noqa: E402
+from .controller import STRUCTURES, controller_tf, reference_tf  # noqa: E402
+from .expr import PlantExpression, parse_expression, parse_plant_expression  # noqa: E402
 from .plant import Plant, as_plant  # noqa: E402
-from .result import RESULT_KEYS, BatchResult, Status, TuneResult  # noqa: E402
-from .structures import STRUCTURES, controller_tf  # noqa: E402
+from .result import RESULT_KEYS, BatchResult, RobustResult, Status, TuneResult  # noqa: E402
 from .target import damping_ratio, natural_frequency, target_response, target_tf  # noqa: E402
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "BatchResult",
+    "CRITERIA",
     "Case",
     "Plant",
+    "PlantExpression",
     "RESULT_KEYS",
+    "RobustResult",
     "STRUCTURES",
     "Status",
     "TuneOptions",
@@ -47,7 +41,9 @@ __all__ = [
     "gain_scale",
     "make_case",
     "natural_frequency",
+    "parse_expression",
     "parse_plant_expression",
+    "reference_tf",
     "target_response",
     "target_tf",
     "tune",

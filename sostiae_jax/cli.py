@@ -1,88 +1,106 @@
 """The ``sostiae-jax`` command line.
 
-Unix habits: ``--help`` on every command, results on stdout (a table, ``--json`` or CSV), a
-one-line ``sostiae-jax: error: ...`` on stderr with exit code 2 for bad input, never a traceback.
+Unix habits: ``--help`` on every command; results on stdout (a table, ``--json`` or CSV); every
+error a single line ``sostiae-jax: error: ...`` on stderr, never a traceback; exit codes 0
+(success), 1 (finished, some input rows bad), 2 (bad input), 130 (interrupted; every finished
+chunk is kept). The same flags mean the same thing on every command: the search flags
+(``--starts``, ``--iterations``, ``--seed``, ...), the case flags (``--criterion``,
+``--sample-time``, ...; for ``tune-batch`` defaults for rows that leave the column empty),
+``--workers``/``--scheduler`` and ``--progress``/``--no-progress`` (default: a bar when stderr
+is a terminal).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
-import math
+import os
 import sys
+import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NoReturn
 
-from .sweep import ResultStore
-
-__all__ = ["main", "parse_coefficients", "read_cases_csv"]
+__all__ = ["main"]
 
 EXIT_OK = 0
+EXIT_SOME_BAD = 1
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+#: Case options as flags: (flag, destination, type, help).
+_CASE_FLAGS = (
+    ("--structure", "structure", str, "PI, PID (ideal) or PIDF (default PID)"),
+    ("--tf", "tf", float, "PIDF derivative filter time constant, s"),
+    ("--delay", "delay", float, "input dead time, s"),
+    ("--criterion", "criterion", str, "iae (default), ise or itae of target - y"),
+    ("--load-weight", "load_weight", float, "add this multiple of the load-step IAE"),
+    ("--setpoint-weight", "setpoint_weight", float, "2-DOF weight b on the setpoint, in [0, 1]"),
+    ("--derivative-weight", "derivative_weight", float, "2-DOF weight c in the derivative"),
+    ("--ms-max", "ms_max", float, "limit on the maximum sensitivity, e.g. 1.6"),
+    ("--mt-max", "mt_max", float, "limit on the maximum complementary sensitivity, e.g. 1.3"),
+    ("--u-max", "u_max", float, "limit on the peak |u| after the unit step"),
+    ("--noise-max", "noise_max", float, "limit on the PIDF's high-frequency gain Kp + Kd/Tf"),
+    ("--sample-time", "sample_time", float, "run the controller every this many seconds"),
+)
+_SEARCH_FLAGS = (
+    ("--starts", "starts", int, "starting points screened per case (default 32)"),
+    ("--iterations", "iterations", int, "most Gauss-Newton iterations on the search grid (30)"),
+    ("--polish-iterations", "polish_iterations", int, "most iterations on the reporting grid"),
+    ("--seed", "seed", int, "seed of the random starts (default 0)"),
+    ("--chunk-size", "chunk_size", int, "cases per compiled batch (default 256)"),
+    ("--method", "method", str, "gauss-newton (default) or optax"),
+)
 
 
-class CliError(ValueError):
-    """Bad input detected by the command line (reported in one line, exit code 2)."""
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (and exit code 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"sostiae-jax: error: {message} (see {self.prog} --help)\n")
 
 
-def parse_coefficients(text: str, name: str) -> list[float]:
-    """Space- (or comma-) separated numbers, highest power first, e.g. ``"1 3 3 1"``."""
-    parts = text.replace(",", " ").split()
-    if not parts:
-        raise CliError(f"{name}: give coefficients, highest power first, e.g. --{name} '1 3 3 1'")
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        raise CliError(f"{name}: {text!r} is not a list of numbers, e.g. '1 3 3 1'") from None
-    if not all(math.isfinite(v) for v in values):
-        raise CliError(f"{name}: coefficients must be finite numbers (no nan or inf)")
-    return values
+def _add_flags(parser: argparse.ArgumentParser, flags, title: str) -> None:
+    group = parser.add_argument_group(title)
+    for flag, dest, kind, text in flags:
+        group.add_argument(flag, dest=dest, type=kind, default=None, help=text)
 
 
-def _tuning_options(args: argparse.Namespace) -> dict[str, Any]:
-    values = {"starts": args.starts, "iterations": args.iterations, "seed": args.seed}
-    return {k: v for k, v in values.items() if v is not None}
-
-
-def _add_search_options(parser: argparse.ArgumentParser, defaults: bool = True) -> None:
-    """--starts/--iterations/--seed; with ``defaults=False`` unset ones stay None (the config's)."""
-    group = parser.add_argument_group("search")
-    group.add_argument(
-        "--starts",
-        type=int,
-        default=32 if defaults else None,
-        help="starting points screened per case (default 32)",
+def _add_running(parser: argparse.ArgumentParser, parallel: bool = True) -> None:
+    _add_flags(parser, _SEARCH_FLAGS, "search")
+    group = parser.add_argument_group("running")
+    if parallel:
+        group.add_argument(
+            "--workers", type=int, default=None, help="local processes tuning chunks in parallel"
+        )
+        group.add_argument(
+            "--scheduler",
+            default=None,
+            metavar="ADDRESS",
+            help="a Dask scheduler (tcp://host:8786 or a scheduler JSON file); needs the "
+            "'dask' extra",
+        )
+    bar = group.add_mutually_exclusive_group()
+    bar.add_argument(
+        "--progress",
+        dest="progress",
+        action="store_true",
+        default=None,
+        help="show a progress bar on stderr (default: when stderr is a terminal)",
     )
-    group.add_argument(
-        "--iterations",
-        type=int,
-        default=30 if defaults else None,
-        help="most Gauss-Newton iterations on the search grid (default 30)",
-    )
-    group.add_argument(
-        "--seed",
-        type=int,
-        default=0 if defaults else None,
-        help="seed of the random starts (default 0)",
-    )
-    group.add_argument(
-        "--workers",
-        type=int,
-        default=1,
-        help="processes that tune chunks of cases in parallel (default 1)",
+    bar.add_argument(
+        "--no-progress", dest="progress", action="store_false", help="never show a progress bar"
     )
 
 
 def _build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="sostiae-jax",
         description="SOSTIAE PID tuning: minimise the IAE to a second-order target (Ts, PO).",
     )
     parser.add_argument("--version", action="version", version=f"sostiae-jax {__version__}")
-    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     tune = commands.add_parser(
         "tune",
@@ -93,22 +111,22 @@ def _build_parser() -> argparse.ArgumentParser:
     plant.add_argument("--num", help="numerator coefficients, highest power first ('1')")
     plant.add_argument("--plant", help="expression in s, e.g. 'exp(-0.5*s)/(s+1)^2'")
     tune.add_argument("--den", help="denominator coefficients with --num ('1 3 3 1')")
-    tune.add_argument("--delay", type=float, default=None, help="input dead time in seconds")
     tune.add_argument("--ts", type=float, required=True, help="target settling time, s (2 %% band)")
     tune.add_argument("--po", type=float, required=True, help="target overshoot, percent [0, 100)")
-    tune.add_argument("--structure", default="PID", help="PI, PID (ideal) or PIDF (default PID)")
-    tune.add_argument("--tf", type=float, default=None, help="PIDF derivative filter constant, s")
-    tune.add_argument(
-        "--ms-max", type=float, default=None, help="limit on the maximum sensitivity, e.g. 1.6"
-    )
     tune.add_argument("--json", action="store_true", help="print one JSON object")
-    _add_search_options(tune)
+    _add_flags(tune, _CASE_FLAGS, "case")
+    _add_running(tune, parallel=False)
 
     batch = commands.add_parser(
         "tune-batch",
         help="tune every row of a CSV file in one batched call",
-        description="CSV columns: num, den (space-separated, highest power first), delay, ts, po, "
-        "structure, optional tf, ms_max and name. One output row per input row, in order.",
+        description="CSV columns: num, den (space-separated, highest power first) or plant (an "
+        "expression), ts, po, and optional delay, structure, tf, name, criterion, load_weight, "
+        "setpoint_weight, derivative_weight, ms_max, mt_max, u_max, noise_max, sample_time; "
+        "the case flags fill cells a row leaves empty. One output row per input row, in "
+        "order: its case number, its settings as used, the result's figures and an error "
+        "column; with -o the file is written after every chunk, atomically, and --resume "
+        "continues an interrupted run.",
     )
     batch.add_argument("cases", help="input CSV file ('-' for stdin)")
     batch.add_argument("-o", "--output", default="-", help="output CSV file (default stdout)")
@@ -117,25 +135,25 @@ def _build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="stop at the first bad row instead of reporting it and going on",
     )
-    batch.add_argument("--progress", action="store_true", help="show a progress bar on stderr")
     batch.add_argument(
         "--resume",
         action="store_true",
         help="continue an interrupted run: keep the rows already in -o",
     )
-    _add_search_options(batch)
+    _add_flags(batch, _CASE_FLAGS, "defaults for empty columns")
+    _add_running(batch)
 
     sweep = commands.add_parser(
         "sweep",
         help="tune plants x structures x a Ts/PO grid from a TOML file",
         description="Results are written after every chunk (atomically), so an interrupted "
-        "sweep keeps what it finished; --resume continues it without repeating rows.",
+        "sweep keeps what it finished; --resume continues it without repeating rows. Search "
+        "flags override the config's [options].",
     )
     sweep.add_argument("config", help="TOML file (see sostiae_jax.sweep for the format)")
     sweep.add_argument("-o", "--output", help="results CSV (default: 'output' in the config)")
     sweep.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
-    sweep.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    _add_search_options(sweep, defaults=False)
+    _add_running(sweep)
 
     plot = commands.add_parser(
         "plot",
@@ -149,47 +167,93 @@ def _build_parser() -> argparse.ArgumentParser:
         "reproduce",
         help="reproduce the paper and run the experiments",
         description="Table 1 and Figures 1-3, Astrom's benchmark, a design grid, a plant family "
-        "against SIMC and a sampled target; prints the tables, writes CSV and PNG files.",
+        "against SIMC, a sampled target and the studies of the wider options; prints the "
+        "tables, writes CSV and PNG files.",
     )
     reproduce.add_argument("--out", default="results", help="output folder (default ./results)")
-    reproduce.add_argument("--quick", action="store_true", help="fewer starts (for tests)")
-    reproduce.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    reproduce.add_argument(
-        "--only",
-        nargs="+",
-        metavar="NAME",
-        help="run only these experiments (table1 astrom design_grid plant_family user_target)",
+    reproduce.add_argument("--quick", action="store_true", help="the small forms (for tests)")
+    reproduce.add_argument("--only", nargs="+", metavar="NAME", help="run only these experiments")
+    bar = reproduce.add_mutually_exclusive_group()
+    bar.add_argument(
+        "--progress",
+        dest="progress",
+        action="store_true",
+        default=None,
+        help="show a progress bar on stderr (default: when stderr is a terminal)",
+    )
+    bar.add_argument(
+        "--no-progress", dest="progress", action="store_false", help="never show a progress bar"
     )
     return parser
 
 
+def _progress(args: argparse.Namespace) -> bool:
+    if args.progress is not None:
+        return bool(args.progress)
+    return sys.stderr.isatty()
+
+
+def _values(args: argparse.Namespace, flags) -> dict[str, Any]:
+    return {dest: getattr(args, dest) for _, dest, _, _ in flags if getattr(args, dest) is not None}
+
+
+def _search_options(args: argparse.Namespace):
+    from .case import split_options
+
+    return split_options(_values(args, _SEARCH_FLAGS))
+
+
+def _check_running(args: argparse.Namespace) -> None:
+    """Refuse bad --workers / --scheduler before any work is done."""
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: give a positive number of processes")
+    if args.scheduler is not None and args.workers is not None:
+        raise ValueError("--scheduler, --workers: give one (the scheduler's cluster has workers)")
+
+
+def _executor(args: argparse.Namespace):
+    """``(workers, executor, close)`` from --workers / --scheduler."""
+    _check_running(args)
+    workers = 1 if args.workers is None else args.workers
+    if args.scheduler is None:
+        return workers, None, None
+    try:
+        from .cluster import connect
+    except ModuleNotFoundError as error:
+        if error.name != f"{__package__}.cluster":
+            raise
+        raise ValueError("--scheduler: not available in this version; use --workers N") from None
+
+    client = connect(args.scheduler)
+    return 1, client.get_executor(pure=False), client.close
+
+
 def _print_table(record: dict[str, Any], out) -> None:
     for key, value in record.items():
-        text = f"{value:.6g}" if isinstance(value, float) else str(value)
-        print(f"{key:>15}  {text}", file=out)
+        if value is None:
+            text = "-"
+        else:
+            text = f"{value:.6g}" if isinstance(value, float) else str(value)
+        print(f"{key:>17}  {text}", file=out)
 
 
 def _command_tune(args: argparse.Namespace) -> int:
-    from .api import tune
+    from .api import tune_cases
+    from .case import make_case
+    from .table import parse_coefficients
 
     if args.num is not None:
         if args.den is None:
-            raise CliError("den: --num needs --den, e.g. --num 1 --den '1 3 3 1'")
+            raise ValueError("den: --num needs --den, e.g. --num 1 --den '1 3 3 1'")
         plant: Any = (parse_coefficients(args.num, "num"), parse_coefficients(args.den, "den"))
     else:
         if args.den is not None:
-            raise CliError("den: use --den with --num, not with --plant")
+            raise ValueError("den: use --den with --num, not with --plant")
         plant = args.plant
-    result = tune(
-        plant,
-        args.ts,
-        args.po,
-        args.structure,
-        tf=args.tf,
-        delay=args.delay,
-        ms_max=args.ms_max,
-        **_tuning_options(args),
-    )
+    values = _values(args, _CASE_FLAGS)
+    structure = values.pop("structure", "PID")
+    case = make_case(plant, args.ts, args.po, structure, **values)
+    result = tune_cases([case], _search_options(args), progress=_progress(args))[0]
     record = result.to_dict()
     if args.json:
         print(json.dumps(record))
@@ -198,76 +262,44 @@ def _command_tune(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-INPUT_COLUMNS = ("num", "den", "delay", "ts", "po", "structure", "tf", "ms_max", "name")
+def _test_hold(rows_stored: int) -> None:
+    """Test hook: with ``SOSTIAE_JAX_TEST_HOLD=N`` in the environment, once at least N rows are
+    stored, say so on stderr and wait, mid-run, until Ctrl-C (so that an interrupt test cannot
+    race the run). Nothing happens without the variable."""
+    wanted = os.environ.get("SOSTIAE_JAX_TEST_HOLD")
+    if not wanted or rows_stored < int(wanted):
+        return
+    from . import interrupt
+
+    print(f"sostiae-jax: test hold: {rows_stored} rows stored", file=sys.stderr, flush=True)
+    while not interrupt.requested():
+        time.sleep(0.01)
 
 
-def read_cases_csv(text: str):
-    """Parse tune-batch CSV text into ``(rows, cases, errors)``.
-
-    ``cases[i]`` is a validated :class:`~sostiae_jax.api.Case` or ``None``; ``errors[i]`` the
-    one-line message for a bad row (row numbers count the header as row 1).
-    """
-    from .api import make_case
-
-    reader = csv.DictReader(text.splitlines())
-    if reader.fieldnames is None:
-        raise CliError("cases: the CSV file is empty; it needs a header num,den,delay,ts,po,...")
-    fields = [f.strip() for f in reader.fieldnames]
-    missing = [c for c in ("num", "den", "ts", "po") if c not in fields]
-    if missing:
-        raise CliError(f"cases: missing column(s) {', '.join(missing)}; header needs num,den,ts,po")
-    rows: list[dict[str, str]] = []
-    cases: list[Any] = []
-    errors: list[str] = []
-    for number, raw in enumerate(reader, start=2):
-        row = {k.strip(): (v or "").strip() for k, v in raw.items() if k is not None}
-        rows.append(row)
-        try:
-            if None in raw:
-                raise CliError("more fields than the header has columns")
-            delay = _number(row["delay"], "delay") if row.get("delay") else None
-            tf = _number(row["tf"], "tf") if row.get("tf") else None
-            case = make_case(
-                (parse_coefficients(row["num"], "num"), parse_coefficients(row["den"], "den")),
-                _number(row["ts"], "ts"),
-                _number(row["po"], "po"),
-                row.get("structure") or "PID",
-                tf=tf,
-                delay=delay,
-                name=row.get("name", ""),
-                ms_max=_number(row["ms_max"], "ms_max") if row.get("ms_max") else None,
-            )
-            cases.append(case)
-            errors.append("")
-        except ValueError as error:
-            cases.append(None)
-            errors.append(f"row {number}: {error}")
-    return rows, cases, errors
-
-
-def _number(text: str, name: str) -> float:
+def _read_text(path: str, what: str) -> str:
+    if path == "-":
+        return sys.stdin.read()
     try:
-        return float(text)
-    except ValueError:
-        raise CliError(f"{name}: {text!r} is not a number") from None
+        with open(path, encoding="utf-8") as stream:
+            return stream.read()
+    except OSError as error:
+        raise ValueError(f"{what}: cannot read {path!r} ({error.strerror})") from None
 
 
 def _command_tune_batch(args: argparse.Namespace) -> int:
-    from .api import TuneOptions, tune_cases
+    from .api import tune_cases
     from .result import RESULT_KEYS
+    from .table import INPUT_COLUMNS, ResultStore, csv_text, read_cases_csv
 
-    if args.cases == "-":
-        text = sys.stdin.read()
-    else:
-        try:
-            with open(args.cases, encoding="utf-8") as stream:
-                text = stream.read()
-        except OSError as error:
-            raise CliError(f"cases: cannot read {args.cases!r} ({error.strerror})") from None
-    rows, cases, errors = read_cases_csv(text)
+    _check_running(args)
+    if args.resume and args.output == "-":
+        raise ValueError("--resume: continues an output file; give it with -o RESULTS.csv")
+    options = _search_options(args)
+    text = _read_text(args.cases, "cases")
+    rows, cases, errors = read_cases_csv(text, _values(args, _CASE_FLAGS))
     bad = [e for e in errors if e]
     if bad and args.strict:
-        raise CliError(bad[0])
+        raise ValueError(bad[0])
     for message in bad:
         print(f"sostiae-jax: warning: {message}; row skipped", file=sys.stderr)
     input_columns = [c for c in INPUT_COLUMNS if any(c in row for row in rows)]
@@ -275,12 +307,13 @@ def _command_tune_batch(args: argparse.Namespace) -> int:
     fieldnames = ["case", *input_columns, *extra, "error"]
 
     def record(index: int, result: Any | None) -> dict[str, Any]:
+        """A bad row keeps its cells; a tuned row shows the settings as used (defaults filled
+        in) and the result's figures."""
         out: dict[str, Any] = {"case": index, **{c: rows[index].get(c, "") for c in input_columns}}
         if result is None:
             out.update({k: "" for k in extra}, status="invalid_input", error=errors[index])
         else:
-            values = result.to_dict()
-            out.update({k: ("" if values[k] is None else values[k]) for k in extra}, error="")
+            out.update({k: v for k, v in result.to_dict().items() if k in fieldnames}, error="")
         return out
 
     store = ResultStore(args.output, fieldnames, resume=args.resume) if args.output != "-" else None
@@ -297,55 +330,74 @@ def _command_tune_batch(args: argparse.Namespace) -> int:
         lines.update({int(r["case"]): r for r in new})
         if store is not None:
             store.add(new)
+            _test_hold(len(store.rows))
 
     if todo:
-        tune_cases(
-            [cases[i] for i in todo],
-            TuneOptions(**_tuning_options(args)),
-            progress=args.progress,
-            on_chunk=finished,
-            workers=args.workers,
-        )
+        workers, executor, close = _executor(args)
+        try:
+            tune_cases(
+                [cases[i] for i in todo],
+                options,
+                progress=_progress(args),
+                on_chunk=finished,
+                workers=workers,
+                executor=executor,
+            )
+        except KeyboardInterrupt:
+            if store is None:  # to stdout: the finished rows are all there is to keep
+                sys.stdout.write(csv_text(fieldnames, [lines[i] for i in sorted(lines)]))
+            raise
+        finally:
+            if close is not None:
+                close()
     if store is None:
-        sys.stdout.write(_csv_text(fieldnames, [lines[i] for i in sorted(lines)]))
-    return EXIT_OK if not bad else 1
+        sys.stdout.write(csv_text(fieldnames, [lines[i] for i in sorted(lines)]))
+    return EXIT_OK if not bad else EXIT_SOME_BAD
 
 
 def _command_sweep(args: argparse.Namespace) -> int:
-    from .api import TuneOptions, tune_cases
+    from .api import tune_cases
     from .result import RESULT_KEYS
     from .sweep import load_sweep
+    from .table import ResultStore
 
-    cases, descriptions, options, output = load_sweep(args.config)
-    output = args.output or output
+    _check_running(args)
+    sweep = load_sweep(args.config, _values(args, _SEARCH_FLAGS))
+    output = args.output or sweep.output
     if not output:
-        raise CliError("output: give -o RESULTS.csv or 'output = ...' in the config")
-    settings = {**options, **{k: v for k, v in _tuning_options(args).items() if v is not None}}
+        raise ValueError("output: give -o RESULTS.csv or 'output = ...' in the config")
     keys = [k for k in RESULT_KEYS if k not in ("name", "structure", "ts", "po")]
-    store = ResultStore(
-        output, ["case", "name", "structure", "ts", "po", *keys], resume=args.resume
-    )
-    todo = [i for i in range(len(cases)) if i not in store.done]
+    columns = ["case", "name", "structure", "ts", "po", *keys]
+    store = ResultStore(output, columns, resume=args.resume)
+    todo = [i for i in range(len(sweep.cases)) if i not in store.done]
     if not todo:
-        print(f"sostiae-jax: {output}: all {len(cases)} cases are done", file=sys.stderr)
+        print(f"sostiae-jax: {output}: all {len(sweep.cases)} cases are done", file=sys.stderr)
         return EXIT_OK
 
     def finished(indices: list[int], results: list[Any]) -> None:
         rows = []
         for i, result in zip(indices, results, strict=True):
             values = result.to_dict()
-            rows.append({**descriptions[todo[i]], **{k: values[k] for k in keys}})
+            rows.append({**sweep.descriptions[todo[i]], **{k: values[k] for k in keys}})
         store.add(rows)
+        _test_hold(len(store.rows))
 
-    tune_cases(
-        [cases[i] for i in todo],
-        TuneOptions(**settings),
-        progress=not args.no_progress,
-        on_chunk=finished,
-        workers=args.workers,
-    )
+    workers, executor, close = _executor(args)
+    try:
+        tune_cases(
+            [sweep.cases[i] for i in todo],
+            sweep.options,
+            progress=_progress(args),
+            on_chunk=finished,
+            workers=workers,
+            executor=executor,
+        )
+    finally:
+        if close is not None:
+            close()
     print(
-        f"sostiae-jax: wrote {len(store.rows)} of {len(cases)} cases to {output}", file=sys.stderr
+        f"sostiae-jax: wrote {len(store.rows)} of {len(sweep.cases)} cases to {output}",
+        file=sys.stderr,
     )
     return EXIT_OK
 
@@ -355,35 +407,30 @@ def _command_reproduce(args: argparse.Namespace) -> int:
     from .reproduce import run
 
     only = tuple(args.only) if args.only else EXPERIMENTS
-    run(args.out, quick=args.quick, progress=not args.no_progress, only=only)
+    run(args.out, quick=args.quick, progress=_progress(args), only=only)
     return EXIT_OK
 
 
 def _command_plot(args: argparse.Namespace) -> int:
-    from .sweep import plot_results
+    from .plots import plot_results
 
     for path in plot_results(args.results, args.out):
         print(path)
     return EXIT_OK
 
 
-def _csv_text(fieldnames: Sequence[str], rows: Sequence[dict[str, Any]]) -> str:
-    import io
-
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=list(fieldnames), lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    return buffer.getvalue()
+def _one_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``sostiae-jax`` console script; returns the exit code.
-
-    Exit codes: 0 success, 1 finished with some bad rows reported (tune-batch), 2 bad input.
-    """
+    """Entry point of the ``sostiae-jax`` console script; returns the exit code."""
     parser = _build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as stop:  # --help, --version, or a usage error already printed
+        return int(stop.code or 0) if isinstance(stop.code, int) else EXIT_USAGE
     if args.command is None:
         parser.print_help(sys.stderr)
         return EXIT_USAGE
@@ -397,12 +444,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return handlers[args.command](args)
     except ValueError as error:
-        message = str(error).splitlines()[0] if str(error) else type(error).__name__
-        print(f"sostiae-jax: error: {message}", file=sys.stderr)
+        print(f"sostiae-jax: error: {_one_line(error)}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("sostiae-jax: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
+    except OSError as error:  # a file that cannot be read or written
+        where = f"{error.filename}: " if error.filename else ""
+        print(f"sostiae-jax: error: {where}{error.strerror or error}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as error:  # noqa: BLE001 - the CLI never prints a traceback
+        print(
+            f"sostiae-jax: internal error: {type(error).__name__}: {_one_line(error)} "
+            "(please report it)",
+            file=sys.stderr,
+        )
+        return 3
 
 
 if __name__ == "__main__":  # pragma: no cover

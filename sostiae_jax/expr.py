@@ -1,30 +1,58 @@
-"""A small, safe parser for rational transfer-function expressions in ``s``.
+"""A small, safe parser for rational transfer-function expressions in ``s``, with parameters.
 
 ``parse_plant_expression("exp(-0.5 s)/(s+1)^2")`` returns ``(num, den, delay)``. The grammar is
 closed: numbers, the variable ``s``, ``+ - * /``, ``^`` or ``**`` with a small integer exponent,
 parentheses, implicit multiplication (``2s``, ``(s+1)(s+2)``) and one function, ``exp(-L*s)``,
 for an input dead time. Nothing is ever evaluated by Python (no ``eval``); the length, the exponents
 and the degree are bounded so that no input can make the parser hang or allocate without limit.
+
+``parse_expression("k*exp(-L*s)/(T*s+1)", ["k", "T", "L"])`` also allows declared scalar
+*parameters* wherever a number may stand (not in exponents) and returns a :class:`PlantExpression`:
+an immutable tree, parsed once, whose :meth:`~PlantExpression.evaluate` gives ``(num, den, delay)``
+for given parameter values with NumPy, or with ``jax.numpy`` as a traceable (``jit``, ``vmap``,
+``grad``) function of the values. The polynomial structure (the degrees) is decided symbolically
+when parsing, treating parameters as independent non-zero symbols, so every evaluation returns
+arrays of the same length; sub-expressions without parameters are folded into constants with the
+same floating-point arithmetic as :func:`parse_plant_expression`.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import re
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 
-__all__ = ["parse_plant_expression", "MAX_EXPRESSION_LENGTH", "MAX_EXPONENT", "MAX_DEGREE"]
+__all__ = [
+    "parse_plant_expression",
+    "parse_expression",
+    "PlantExpression",
+    "MAX_EXPRESSION_LENGTH",
+    "MAX_EXPONENT",
+    "MAX_DEGREE",
+    "MAX_EXPANSION",
+]
 
 MAX_EXPRESSION_LENGTH = 500
 MAX_EXPONENT = 40
 MAX_DEGREE = 60
+MAX_EXPANSION = 250_000  # products of parameter monomials allowed while expanding one expression
 
 _TOKEN = re.compile(
     r"\s*(?:(?P<num>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)|(?P<name>[A-Za-z_]\w*)"
     r"|(?P<op>\*\*|[-+*/^()]))"
 )
+_IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+_RESERVED = ("s", "exp")
+_NO_VALUES: Mapping[str, Any] = MappingProxyType({})
+
+
+# --- numbers only: sub-expressions without parameters (the original arithmetic) ----------------
 
 
 @dataclass(frozen=True)
@@ -73,9 +101,299 @@ class _Rational:
             result = result * self
         return result
 
-    @property
-    def is_constant(self) -> bool:
-        return len(np.trim_zeros(self.num, "f")) <= 1 and len(np.trim_zeros(self.den, "f")) <= 1
+
+# --- symbols: the structure of sub-expressions with parameters, decided once when parsing ------
+# A coefficient is a polynomial in the parameters, {monomial: float} with no zero entries ({} is
+# zero); a monomial is a sorted tuple of (parameter index, power). Parameters only ever multiply
+# (a quotient keeps num and den apart), so powers stay positive and no monomial cancels to 1.
+
+_Monomial = tuple[tuple[int, int], ...]
+_Coefficient = dict[_Monomial, float]
+_Ratio = tuple[_Coefficient, _Coefficient]  # a delay: numerator / denominator
+
+
+class _Budget:
+    """Counts monomial products so that no expression can make the expansion run away."""
+
+    def __init__(self) -> None:
+        self.left = MAX_EXPANSION
+
+    def spend(self, count: int) -> None:
+        self.left -= count
+        if self.left < 0:
+            raise ValueError(
+                f"plant: the expression has too many parameter terms to expand (over "
+                f"{MAX_EXPANSION} products); simplify it or substitute numbers"
+            )
+
+
+def _monomial_mul(a: _Monomial, b: _Monomial) -> _Monomial:
+    if not a:
+        return b
+    if not b:
+        return a
+    powers = dict(a)
+    for index, power in b:
+        powers[index] = powers.get(index, 0) + power
+    return tuple(sorted(powers.items()))
+
+
+def _coefficient_add(a: _Coefficient, b: _Coefficient, sign: float = 1.0) -> _Coefficient:
+    out = dict(a)
+    for monomial, value in b.items():
+        total = out.get(monomial, 0.0) + sign * value
+        if total == 0.0:
+            out.pop(monomial, None)
+        else:
+            out[monomial] = total
+    return out
+
+
+def _coefficient_mul(a: _Coefficient, b: _Coefficient, budget: _Budget) -> _Coefficient:
+    budget.spend(len(a) * len(b))
+    out: _Coefficient = {}
+    for ma, va in a.items():
+        for mb, vb in b.items():
+            monomial = _monomial_mul(ma, mb)
+            out[monomial] = out.get(monomial, 0.0) + va * vb
+    return {monomial: value for monomial, value in out.items() if value != 0.0}
+
+
+def _constant(value: float) -> _Coefficient:
+    return {(): float(value)} if value != 0.0 else {}
+
+
+def _polyadd(a: tuple[_Coefficient, ...], b: tuple[_Coefficient, ...]) -> tuple[_Coefficient, ...]:
+    size = max(len(a), len(b))
+    a = ({},) * (size - len(a)) + a
+    b = ({},) * (size - len(b)) + b
+    return tuple(_coefficient_add(x, y) for x, y in zip(a, b, strict=True))
+
+
+def _polymul(
+    a: tuple[_Coefficient, ...], b: tuple[_Coefficient, ...], budget: _Budget
+) -> tuple[_Coefficient, ...]:
+    out: list[_Coefficient] = [{} for _ in range(len(a) + len(b) - 1)]
+    for i, x in enumerate(a):
+        for j, y in enumerate(b):
+            if x and y:
+                out[i + j] = _coefficient_add(out[i + j], _coefficient_mul(x, y, budget))
+    return tuple(out)
+
+
+def _ratio_add(a: _Ratio, b: _Ratio, budget: _Budget) -> _Ratio:
+    if a[1] == b[1]:
+        return _coefficient_add(a[0], b[0]), a[1]
+    num = _coefficient_add(
+        _coefficient_mul(a[0], b[1], budget), _coefficient_mul(b[0], a[1], budget)
+    )
+    return num, _coefficient_mul(a[1], b[1], budget)
+
+
+def _ratio_equal(a: _Ratio, b: _Ratio, budget: _Budget) -> bool:
+    if a[1] == b[1]:
+        return a[0] == b[0]
+    cross = _coefficient_mul(a[0], b[1], budget)
+    return not _coefficient_add(cross, _coefficient_mul(b[0], a[1], budget), -1.0)
+
+
+def _ratio_value(ratio: _Ratio) -> float | None:
+    """The value of a delay that involves no parameter, else None."""
+    num, den = ratio
+    if not den or any(num.keys() - {()}) or any(den.keys() - {()}):
+        return None
+    return num.get((), 0.0) / den[()]
+
+
+def _leading_zeros(poly: tuple[_Coefficient, ...]) -> int:
+    return next((i for i, c in enumerate(poly) if c), len(poly))
+
+
+@dataclass(frozen=True, eq=False)
+class _Symbolic:
+    """num(s)/den(s) * exp(-delay s) with coefficients polynomial in the parameters."""
+
+    num: tuple[_Coefficient, ...]
+    den: tuple[_Coefficient, ...]
+    delay: _Ratio
+
+    @staticmethod
+    def of(value: _Rational | _Symbolic) -> _Symbolic:
+        if isinstance(value, _Symbolic):
+            return value
+        return _Symbolic(
+            tuple(_constant(c) for c in value.num),
+            tuple(_constant(c) for c in value.den),
+            (_constant(value.delay), {(): 1.0}),
+        )
+
+    def _check(self) -> _Symbolic:
+        if max(len(self.num), len(self.den)) - 1 > MAX_DEGREE:
+            raise ValueError(
+                f"plant: polynomial degree above {MAX_DEGREE}; simplify the expression"
+            )
+        for coefficient in (*self.num, *self.den, *self.delay):
+            if not all(math.isfinite(value) for value in coefficient.values()):
+                raise ValueError("plant: the expression overflows to a non-finite coefficient")
+        return self
+
+    def add(self, other: _Symbolic, budget: _Budget) -> _Symbolic:
+        if not _ratio_equal(self.delay, other.delay, budget):
+            raise ValueError("plant: terms with different exp() delays cannot be added")
+        num = _polyadd(_polymul(self.num, other.den, budget), _polymul(other.num, self.den, budget))
+        return _Symbolic(num, _polymul(self.den, other.den, budget), self.delay)._check()
+
+    def neg(self) -> _Symbolic:
+        num = tuple({m: -v for m, v in c.items()} for c in self.num)
+        return _Symbolic(num, self.den, self.delay)
+
+    def mul(self, other: _Symbolic, budget: _Budget) -> _Symbolic:
+        return _Symbolic(
+            _polymul(self.num, other.num, budget),
+            _polymul(self.den, other.den, budget),
+            _ratio_add(self.delay, other.delay, budget),
+        )._check()
+
+    def inverse(self) -> _Symbolic:
+        if not any(self.num):
+            raise ValueError("plant: division by zero in the expression")
+        return _Symbolic(
+            self.den, self.num, ({m: -v for m, v in self.delay[0].items()}, self.delay[1])
+        )
+
+
+# --- the tree, evaluated on demand with numpy or jax.numpy -----------------------------------
+
+
+class _Evaluation:
+    """One evaluation: the array module, the parameter values, the exp() delays met (NumPy)."""
+
+    def __init__(self, xp: Any, values: Mapping[str, Any]):
+        self.xp = xp
+        self.values = values
+        self.checked = xp is np
+        self.delays: list[Any] = []
+
+    def polymul(self, a: Any, b: Any) -> Any:
+        if a.shape[0] == 1 or b.shape[0] == 1:
+            return a * b  # a constant factor: a plain (broadcast) product
+        if self.checked:
+            return np.convolve(a, b)
+        return self.xp.convolve(a, b, precision="highest")
+
+    def polyadd(self, a: Any, b: Any) -> Any:
+        gap = a.shape[0] - b.shape[0]
+        if gap == 0:
+            return a + b
+        if gap < 0:
+            a, b, gap = b, a, -gap
+        return a + self.xp.concatenate((self.xp.zeros(gap, dtype=b.dtype), b))
+
+
+_Array3 = tuple[Any, Any, Any]
+
+
+class _Node:
+    def eval(self, ev: _Evaluation) -> _Array3:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class _Const(_Node):
+    num: tuple[float, ...]
+    den: tuple[float, ...]
+    delay: float
+    arrays: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        arrays = np.array(self.num, dtype=float), np.array(self.den, dtype=float)
+        for array in arrays:
+            array.flags.writeable = False
+        object.__setattr__(self, "arrays", arrays)
+
+    @staticmethod
+    def of(value: _Rational) -> _Const:
+        return _Const(tuple(map(float, value.num)), tuple(map(float, value.den)), value.delay)
+
+    def eval(self, ev: _Evaluation) -> _Array3:
+        num, den = self.arrays
+        if ev.checked:
+            return num, den, self.delay
+        return ev.xp.asarray(num), ev.xp.asarray(den), self.delay
+
+
+@dataclass(frozen=True)
+class _Param(_Node):
+    name: str
+
+    def eval(self, ev: _Evaluation) -> _Array3:
+        return ev.xp.reshape(ev.values[self.name], (1,)), ev.xp.ones(1, dtype=float), 0.0
+
+
+@dataclass(frozen=True)
+class _Add(_Node):
+    left: _Node
+    right: _Node
+
+    def eval(self, ev: _Evaluation) -> _Array3:
+        (an, ad, delay), (bn, bd, _) = self.left.eval(ev), self.right.eval(ev)
+        num = ev.polyadd(ev.polymul(an, bd), ev.polymul(bn, ad))
+        return num, ev.polymul(ad, bd), delay
+
+
+@dataclass(frozen=True)
+class _Neg(_Node):
+    operand: _Node
+
+    def eval(self, ev: _Evaluation) -> _Array3:
+        num, den, delay = self.operand.eval(ev)
+        return -num, den, delay
+
+
+@dataclass(frozen=True)
+class _Mul(_Node):
+    left: _Node
+    right: _Node
+
+    def eval(self, ev: _Evaluation) -> _Array3:
+        (an, ad, a_delay), (bn, bd, b_delay) = self.left.eval(ev), self.right.eval(ev)
+        return ev.polymul(an, bn), ev.polymul(ad, bd), a_delay + b_delay
+
+
+@dataclass(frozen=True)
+class _Inv(_Node):
+    operand: _Node
+
+    def eval(self, ev: _Evaluation) -> _Array3:
+        num, den, delay = self.operand.eval(ev)
+        return den, num, -delay
+
+
+@dataclass(frozen=True)
+class _Pow(_Node):
+    base: _Node
+    exponent: int  # >= 2; negative exponents are an _Inv below, 0 and 1 never make a node
+
+    def eval(self, ev: _Evaluation) -> _Array3:
+        base_num, base_den, base_delay = self.base.eval(ev)
+        num, den = base_num, base_den
+        for _ in range(self.exponent - 1):
+            num, den = ev.polymul(num, base_num), ev.polymul(den, base_den)
+        return num, den, base_delay * self.exponent
+
+
+@dataclass(frozen=True)
+class _Exp(_Node):
+    argument: _Node  # structurally c*s with c free of s; the delay is -c
+
+    def eval(self, ev: _Evaluation) -> _Array3:
+        num, den, _ = self.argument.eval(ev)
+        delay = -num[-2] / den[-1]
+        ev.delays.append(delay)
+        return ev.xp.ones(1, dtype=float), ev.xp.ones(1, dtype=float), delay
+
+
+# --- tokens and grammar -----------------------------------------------------------------------
 
 
 def _tokenize(text: str) -> list[tuple[str, str]]:
@@ -96,10 +414,71 @@ def _tokenize(text: str) -> list[tuple[str, str]]:
     return tokens
 
 
+@dataclass(frozen=True, eq=False)
+class _Item:
+    """A parsed sub-expression: a constant (node None) or a tree node with its structure."""
+
+    value: _Rational | _Symbolic
+    node: _Node | None = None
+
+    def tree(self) -> _Node:
+        if self.node is not None:
+            return self.node
+        assert isinstance(self.value, _Rational)
+        return _Const.of(self.value)
+
+
+def _one() -> _Item:
+    return _Item(_Rational(np.array([1.0]), np.array([1.0])))
+
+
 class _Parser:
-    def __init__(self, tokens: list[tuple[str, str]]):
+    def __init__(self, tokens: list[tuple[str, str]], declared: tuple[str, ...] = ()):
         self.tokens = tokens
         self.pos = 0
+        self.declared = declared
+        self.used: list[str] = []
+        self.budget = _Budget()
+
+    # arithmetic on items: numbers fold as before, anything with a parameter builds a node
+
+    def add(self, a: _Item, b: _Item) -> _Item:
+        if isinstance(a.value, _Rational) and isinstance(b.value, _Rational):
+            return _Item(a.value + b.value)
+        value = _Symbolic.of(a.value).add(_Symbolic.of(b.value), self.budget)
+        return _Item(value, _Add(a.tree(), b.tree()))
+
+    def neg(self, a: _Item) -> _Item:
+        if isinstance(a.value, _Rational):
+            return _Item(-a.value)
+        node = a.tree()
+        return _Item(a.value.neg(), node.operand if isinstance(node, _Neg) else _Neg(node))
+
+    def mul(self, a: _Item, b: _Item) -> _Item:
+        if isinstance(a.value, _Rational) and isinstance(b.value, _Rational):
+            return _Item(a.value * b.value)
+        value = _Symbolic.of(a.value).mul(_Symbolic.of(b.value), self.budget)
+        return _Item(value, _Mul(a.tree(), b.tree()))
+
+    def inverse(self, a: _Item) -> _Item:
+        if isinstance(a.value, _Rational):
+            return _Item(a.value.inverse())
+        node = a.tree()
+        return _Item(a.value.inverse(), node.operand if isinstance(node, _Inv) else _Inv(node))
+
+    def raise_to(self, a: _Item, exponent: int) -> _Item:
+        if isinstance(a.value, _Rational):
+            return _Item(a.value.power(exponent))
+        if exponent < 0:
+            return self.raise_to(self.inverse(a), -exponent)
+        if exponent == 0:
+            return _one()
+        value = a.value
+        for _ in range(exponent - 1):
+            value = value.mul(a.value, self.budget)
+        return _Item(value, _Pow(a.tree(), exponent) if exponent > 1 else a.tree())
+
+    # the grammar (recursive descent)
 
     def peek(self) -> tuple[str, str] | None:
         return self.tokens[self.pos] if self.pos < len(self.tokens) else None
@@ -113,40 +492,40 @@ class _Parser:
         self.pos += 1
         return token
 
-    def expression(self) -> _Rational:
+    def expression(self) -> _Item:
         value = self.term()
         while (token := self.peek()) is not None and token[1] in "+-":
             self.take()
             other = self.term()
-            value = value + (other if token[1] == "+" else -other)
+            value = self.add(value, other if token[1] == "+" else self.neg(other))
         return value
 
     def _starts_factor(self) -> bool:
         token = self.peek()
         return token is not None and (token[0] in ("num", "name") or token[1] == "(")
 
-    def term(self) -> _Rational:
+    def term(self) -> _Item:
         value = self.unary()
         while True:
             token = self.peek()
             if token is not None and token[1] in ("*", "/"):
                 self.take()
                 other = self.unary()
-                value = value * (other if token[1] == "*" else other.inverse())
+                value = self.mul(value, other if token[1] == "*" else self.inverse(other))
             elif self._starts_factor():  # implicit multiplication: 2s, (s+1)(s+2)
-                value = value * self.power()
+                value = self.mul(value, self.power())
             else:
                 return value
 
-    def unary(self) -> _Rational:
+    def unary(self) -> _Item:
         token = self.peek()
         if token is not None and token[1] in "+-":
             self.take()
             value = self.unary()
-            return -value if token[1] == "-" else value
+            return self.neg(value) if token[1] == "-" else value
         return self.power()
 
-    def power(self) -> _Rational:
+    def power(self) -> _Item:
         base = self.atom()
         token = self.peek()
         if token is not None and token[1] in ("^", "**"):
@@ -156,45 +535,267 @@ class _Parser:
                 self.take()
                 sign = -1 if nxt[1] == "-" else 1
             kind, text = self.take()
+            if kind == "name" and text in self.declared:
+                raise ValueError(
+                    f"plant: exponent {text!r} is a parameter; an exponent must be a whole "
+                    "number, e.g. (s+1)^3"
+                )
             if kind != "num" or not re.fullmatch(r"\d+", text):
                 raise ValueError("plant: an exponent must be a whole number, e.g. (s+1)^3")
             exponent = int(text)
             if exponent > MAX_EXPONENT:
                 raise ValueError(f"plant: exponent {exponent} is above the limit {MAX_EXPONENT}")
-            return base.power(sign * exponent)
+            return self.raise_to(base, sign * exponent)
         return base
 
-    def atom(self) -> _Rational:
+    def atom(self) -> _Item:
         kind, text = self.take()
         if kind == "num":
             number = float(text)
             if not math.isfinite(number):
                 raise ValueError(f"plant: number {text!r} is not finite")
-            return _Rational(np.array([number]), np.array([1.0]))
+            return _Item(_Rational(np.array([number]), np.array([1.0])))
         if kind == "name":
             if text == "s":
-                return _Rational(np.array([1.0, 0.0]), np.array([1.0]))
+                return _Item(_Rational(np.array([1.0, 0.0]), np.array([1.0])))
             if text == "exp":
                 return self.delay_factor()
-            raise ValueError(f"plant: unknown name {text!r}; the only variable is s (and exp())")
+            if text in self.declared:
+                if text not in self.used:
+                    self.used.append(text)
+                symbol: _Coefficient = {((self.declared.index(text), 1),): 1.0}
+                return _Item(_Symbolic((symbol,), ({(): 1.0},), ({}, {(): 1.0})), _Param(text))
+            if not self.declared:
+                raise ValueError(
+                    f"plant: unknown name {text!r}; the only variable is s (and exp())"
+                )
+            names = ", ".join(self.declared)
+            which = "parameter is" if len(self.declared) == 1 else "parameters are"
+            raise ValueError(
+                f"plant: unknown name {text!r}; the variable is s, the {which} {names} "
+                "(declare others)"
+            )
         if text == "(":
             value = self.expression()
             self.take(")")
             return value
         raise ValueError(f"plant: unexpected {text!r} in the expression")
 
-    def delay_factor(self) -> _Rational:
+    def delay_factor(self) -> _Item:
         self.take("(")
         argument = self.expression()
         self.take(")")
-        num = np.trim_zeros(argument.num, "f")
-        den = np.trim_zeros(argument.den, "f")
-        linear = len(den) == 1 and len(num) == 2 and num[1] == 0.0 and argument.delay == 0.0
-        if not linear or num[0] / den[0] > 0.0:
+        bad = "plant: exp() must hold -L*s with a dead time L >= 0, e.g. exp(-0.5*s)"
+        if isinstance(argument.value, _Rational):
+            value = argument.value
+            num = np.trim_zeros(value.num, "f")
+            den = np.trim_zeros(value.den, "f")
+            linear = len(den) == 1 and len(num) == 2 and num[1] == 0.0 and value.delay == 0.0
+            if not linear or num[0] / den[0] > 0.0:
+                raise ValueError(bad)
+            return _Item(_Rational(np.array([1.0]), np.array([1.0]), float(-num[0] / den[0])))
+        sym = argument.value
+        num_s = sym.num[_leading_zeros(sym.num) :]
+        den_s = sym.den[_leading_zeros(sym.den) :]
+        linear = len(den_s) == 1 and len(num_s) == 2 and not num_s[1] and not sym.delay[0]
+        if not linear:
+            raise ValueError(bad.replace("-L*s", "-L*s (linear in s, no constant term)"))
+        delay: _Ratio = ({m: -v for m, v in num_s[0].items()}, den_s[0])
+        known = _ratio_value(delay)
+        if known is not None and known < 0.0:
+            raise ValueError(bad)
+        one = (_constant(1.0),)
+        return _Item(_Symbolic(one, one, delay), _Exp(argument.tree()))
+
+
+# --- the public API ---------------------------------------------------------------------------
+
+
+def _describe(values: Mapping[str, Any], names: Sequence[str]) -> str:
+    return ", ".join(f"{name}={float(values[name]):.6g}" for name in names) or "no parameters"
+
+
+@dataclass(frozen=True)
+class PlantExpression:
+    """A parsed expression: an immutable tree of the closed grammar, evaluated on demand.
+
+    ``text`` is the expression, ``parameters`` the parameter names it uses, in order of first
+    appearance, and ``declared`` all the names it was parsed with (a value is needed for each).
+    Made by :func:`parse_expression`; the structure (degrees) is fixed when parsing.
+    """
+
+    text: str
+    parameters: tuple[str, ...]
+    declared: tuple[str, ...]
+    _root: _Node = field(repr=False)
+    _num_skip: int = field(repr=False)  # structurally zero leading coefficients, dropped
+    _den_skip: int = field(repr=False)
+
+    def _values(self, values: Mapping[str, Any], xp: Any) -> dict[str, Any]:
+        if not isinstance(values, Mapping):
+            raise ValueError("values: pass a mapping from parameter name to value, e.g. {'k': 2}")
+        missing = [name for name in self.declared if name not in values]
+        extra = [key for key in values if key not in self.declared]
+        if missing or extra:
+            problems = []
+            if missing:
+                problems.append("no value for " + ", ".join(map(repr, missing)))
+            if extra:
+                problems.append("unknown name(s) " + ", ".join(map(repr, extra)))
+            declared = ", ".join(self.declared) or "none"
+            raise ValueError(f"values: {'; '.join(problems)} (the parameters are {declared})")
+        out: dict[str, Any] = {}
+        for name in self.parameters:
+            try:
+                value = xp.asarray(values[name], dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"values: parameter {name!r} must be a number, got {values[name]!r:.40}"
+                ) from None
+            if value.ndim != 0:
+                raise ValueError(
+                    f"values: parameter {name!r} must be a scalar, got shape {value.shape}"
+                    " (use jax.vmap for a batch)"
+                )
+            out[name] = value
+        return out
+
+    def evaluate(
+        self, values: Mapping[str, Any] = _NO_VALUES, xp: Any = np
+    ) -> tuple[Any, Any, Any]:
+        """Evaluate the expression for the given parameter values into ``(num, den, delay)``.
+
+        ``values`` maps every declared parameter name to a scalar (a float, a 0-d array or a JAX
+        tracer). ``xp`` is ``numpy`` (the default) or ``jax.numpy``. ``num`` and ``den`` are 1-D
+        coefficient arrays, highest power first, ``den`` monic (divided by its leading
+        coefficient), with lengths fixed by the expression; ``delay`` is the dead time of the
+        ``exp(-L*s)`` factors (a float with NumPy, a 0-d array with ``jax.numpy``).
+
+        With NumPy the values are checked: a negative dead time in an ``exp()`` or overall, a
+        zero leading denominator coefficient or a non-finite result raise a one-line
+        ``ValueError`` naming the values. With ``jax.numpy`` the result is a traceable,
+        differentiable function of the values (``jax.jit``, ``jax.vmap``, ``jax.grad``) and
+        nothing is checked, as the values are traced: the caller validates them (e.g. with one
+        NumPy evaluation, or by keeping ``L >= 0`` and the leading coefficient away from 0).
+
+        >>> expr = parse_expression("k*exp(-L*s)/(T*s+1)", ["k", "T", "L"])
+        >>> expr.parameters
+        ('k', 'L', 'T')
+        >>> num, den, delay = expr.evaluate({"k": 2.0, "T": 4.0, "L": 0.5})
+        >>> num.tolist(), den.tolist(), delay
+        ([0.5], [1.0, 0.25], 0.5)
+        """
+        given = self._values(values, xp)
+        ev = _Evaluation(xp, given)
+        if not ev.checked:
+            num, den, delay = self._root.eval(ev)
+            num, den = num[self._num_skip :], den[self._den_skip :]
+            lead = den[0]
+            return num / lead, den / lead, xp.asarray(delay, dtype=float)
+        with np.errstate(all="ignore"):
+            num, den, delay = self._root.eval(ev)
+            num, den = num[self._num_skip :], den[self._den_skip :]
+            lead = den[0]
+            num, den = num / lead, den / lead
+        if not self.parameters:
+            return num, den, float(delay)
+        where = _describe(given, self.parameters)
+        for dead_time in ev.delays:
+            if not dead_time >= 0.0:
+                raise ValueError(
+                    f"values: exp() has a negative dead time {float(dead_time):.6g} for {where};"
+                    " exp(-L*s) needs L >= 0"
+                )
+        if not delay >= 0.0:
             raise ValueError(
-                "plant: exp() must hold -L*s with a dead time L >= 0, e.g. exp(-0.5*s)"
+                f"values: the expression has a negative net delay {float(delay):.6g} for {where}"
             )
-        return _Rational(np.array([1.0]), np.array([1.0]), float(-num[0] / den[0]))
+        if lead == 0.0:
+            raise ValueError(f"values: the leading denominator coefficient is zero for {where}")
+        if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
+            raise ValueError(f"values: the coefficients are not finite for {where}")
+        return num, den, float(delay)
+
+
+def _check_parameters(parameters: Sequence[str]) -> tuple[str, ...]:
+    if isinstance(parameters, str):
+        raise ValueError(
+            f"parameters: pass a sequence of names such as ('k', 'T'), not the string "
+            f"{parameters!r:.40}"
+        )
+    try:
+        names = tuple(parameters)
+    except TypeError:
+        raise ValueError("parameters: pass a sequence of names such as ('k', 'T')") from None
+    for position, name in enumerate(names):
+        if not isinstance(name, str) or not _IDENTIFIER.fullmatch(name):
+            raise ValueError(
+                f"parameters: {name!r:.40} is not a name; use identifiers such as 'k' or 'T1'"
+            )
+        if name in _RESERVED:
+            raise ValueError(f"parameters: {name!r} is reserved")
+        if name in names[:position]:
+            raise ValueError(f"parameters: {name!r} is declared twice")
+    return names
+
+
+def parse_expression(text: str, parameters: Sequence[str] = ()) -> PlantExpression:
+    """Parse a transfer-function expression in ``s`` with named parameters, once.
+
+    ``parameters`` are the names (identifiers other than ``s`` and ``exp``, no repeats) that may
+    stand for scalars anywhere a number may, e.g. ``"k*exp(-L*s)/(T*s+1)"`` or
+    ``"w^2/(s^2+2*z*w*s+w^2)"``; exponents stay whole-number literals. ``exp()`` must hold
+    ``-L*s``: linear in ``s`` with no constant term, the delay being minus the coefficient of
+    ``s`` (its sign is checked now if it involves no parameter, else by a NumPy evaluation).
+    Returns a :class:`PlantExpression`; raises ``ValueError`` with a one-line message naming the
+    argument (``plant:`` or ``parameters:``) for anything else. The result is cached by text and
+    names.
+
+    >>> parse_expression("k/(T*s+1)^2", ["k", "T"]).evaluate({"k": 3.0, "T": 0.5})[1].tolist()
+    [1.0, 4.0, 4.0]
+    """
+    names = _check_parameters(parameters)
+    if not isinstance(text, str):
+        raise ValueError("plant: the expression must be a string such as '1/(s+1)^3'")
+    return _parse(text, names)
+
+
+@functools.lru_cache(maxsize=512)
+def _parse(text: str, names: tuple[str, ...]) -> PlantExpression:
+    if len(text) > MAX_EXPRESSION_LENGTH:
+        raise ValueError(f"plant: expression longer than {MAX_EXPRESSION_LENGTH} characters")
+    if not text.strip():
+        raise ValueError("plant: the expression is empty; pass e.g. '1/(s+1)^3'")
+    parser = _Parser(_tokenize(text), names)
+    try:
+        item = parser.expression()
+    except RecursionError:
+        raise ValueError("plant: the expression is nested too deeply; simplify it") from None
+    if parser.peek() is not None:
+        raise ValueError(f"plant: unexpected {parser.peek()[1]!r} after the end of the expression")  # type: ignore[index]
+    value = item.value
+    if isinstance(value, _Rational):
+        if value.delay < 0.0:
+            raise ValueError(
+                "plant: the expression has a negative net delay (exp(+L*s)); use exp(-L*s)"
+            )
+        num = np.trim_zeros(np.asarray(value.num, dtype=np.float64), "f")
+        den = np.trim_zeros(np.asarray(value.den, dtype=np.float64), "f")
+        if num.size == 0:
+            raise ValueError("plant: the expression is identically zero")
+        num_skip, den_skip = len(value.num) - num.size, len(value.den) - den.size
+    else:
+        known = _ratio_value(value.delay)
+        if known is not None and known < 0.0:
+            raise ValueError(
+                "plant: the expression has a negative net delay (exp(+L*s)); use exp(-L*s)"
+            )
+        num_skip, den_skip = _leading_zeros(value.num), _leading_zeros(value.den)
+        if num_skip == len(value.num):
+            raise ValueError("plant: the expression is identically zero")
+        if den_skip == len(value.den):
+            raise ValueError("plant: division by zero in the expression")
+    return PlantExpression(text, tuple(parser.used), names, item.tree(), num_skip, den_skip)
 
 
 def parse_plant_expression(text: str) -> tuple[np.ndarray, np.ndarray, float]:
@@ -208,23 +809,5 @@ def parse_plant_expression(text: str) -> tuple[np.ndarray, np.ndarray, float]:
     >>> num.tolist(), den.tolist(), delay
     ([1.0], [1.0, 2.0, 1.0], 0.5)
     """
-    if not isinstance(text, str):
-        raise ValueError("plant: the expression must be a string such as '1/(s+1)^3'")
-    if len(text) > MAX_EXPRESSION_LENGTH:
-        raise ValueError(f"plant: expression longer than {MAX_EXPRESSION_LENGTH} characters")
-    if not text.strip():
-        raise ValueError("plant: the expression is empty; pass e.g. '1/(s+1)^3'")
-    parser = _Parser(_tokenize(text))
-    value = parser.expression()
-    if parser.peek() is not None:
-        raise ValueError(f"plant: unexpected {parser.peek()[1]!r} after the end of the expression")  # type: ignore[index]
-    if value.delay < 0.0:
-        raise ValueError(
-            "plant: the expression has a negative net delay (exp(+L*s)); use exp(-L*s)"
-        )
-    num = np.trim_zeros(np.asarray(value.num, dtype=np.float64), "f")
-    den = np.trim_zeros(np.asarray(value.den, dtype=np.float64), "f")
-    if num.size == 0:
-        raise ValueError("plant: the expression is identically zero")
-    lead = den[0]
-    return num / lead, den / lead, float(value.delay)
+    num, den, delay = parse_expression(text).evaluate()
+    return num, den, delay

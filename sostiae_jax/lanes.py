@@ -1,18 +1,18 @@
-"""Batch-last ("lanes") kernels: the closed loop without dead time, fast on a CPU.
+"""Batch-last ("lanes") kernel: the closed loop without dead time, fast on a CPU.
 
 XLA's CPU backend multiplies a batch of tiny matrices (``(B, 7, 7) @ (B, 7, 7)``) at about
 1-2 GFLOP/s, one small GEMM after another. Written with the batch as the *last* (minor) axis and
 the inner ``k`` sum unrolled, the same product is ``n`` fused, vectorised multiply-adds over
 ``B`` lanes and runs 2-5x faster (``benchmarks/README.md``). Automatic differentiation of that
 form is slow on the CPU (reverse mode 25x and forward mode 6-20x the primal, measured), so the
-package differentiates these kernels by forward differences: with three gains, four primal
-passes in one call.
+package differentiates this kernel by forward differences (:mod:`sostiae_jax.objective`).
 
 The matrix exponential is a degree-12 Taylor polynomial (Paterson-Stockmeyer, 5 products) after
 scaling to ``||X||_1 <= 1/2`` (truncation below 2e-14), followed by per-lane squarings.
 
-Everything matches :func:`sostiae_jax.simulate.step_response` (the reference kernel, built on
-``jax.scipy.linalg.expm``) to rounding; the tests check both against python-control.
+:func:`continuous_response_lanes` matches :func:`sostiae_jax.simulate.continuous_response` (the
+reference kernel, built on ``jax.scipy.linalg.expm``) to rounding; the tests check both against
+python-control.
 """
 
 from __future__ import annotations
@@ -22,24 +22,18 @@ import math
 import jax
 import jax.numpy as jnp
 
-from .simulate import STATE_CLIP, LoopArrays, closed_loop_rows
+from .controller import continuous_law
+from .loop import continuous_loop
+from .simulate import STATE_CLIP, LaneArrays
 
-__all__ = [
-    "mm",
-    "mv",
-    "expm_lanes",
-    "squarings_needed",
-    "default_block",
-    "step_response_lanes",
-    "TAYLOR_NORM",
-]
+__all__ = ["expm_lanes", "default_block", "continuous_response_lanes", "TAYLOR_NORM"]
 
 #: Lanes are scaled by 2^-s until their 1-norm is at most this before the Taylor polynomial.
 TAYLOR_NORM = 0.5
 _INV_FACTORIAL = [1.0 / math.factorial(k) for k in range(13)]
 
 
-def mm(a: jax.Array, b: jax.Array) -> jax.Array:
+def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
     """Lane-wise matrix product ``(m, k, B) x (k, n, B) -> (m, n, B)``."""
     acc = a[:, 0, None, :] * b[None, 0]
     for k in range(1, a.shape[1]):
@@ -47,7 +41,7 @@ def mm(a: jax.Array, b: jax.Array) -> jax.Array:
     return acc
 
 
-def mv(a: jax.Array, x: jax.Array) -> jax.Array:
+def _mv(a: jax.Array, x: jax.Array) -> jax.Array:
     """Lane-wise matrix-vector product ``(m, k, B) x (k, B) -> (m, B)``."""
     acc = a[:, 0] * x[0]
     for k in range(1, a.shape[1]):
@@ -77,17 +71,17 @@ def expm_lanes(x: jax.Array, max_squarings: int = 60) -> tuple[jax.Array, jax.Ar
     x = x * jnp.exp2(-s)
     eye = jnp.eye(m, dtype=x.dtype)[:, :, None]
     c = _INV_FACTORIAL
-    x2 = mm(x, x)
-    x3 = mm(x2, x)
-    x4 = mm(x2, x2)
+    x2 = _mm(x, x)
+    x3 = _mm(x2, x)
+    x4 = _mm(x2, x2)
     p0 = eye + x + c[2] * x2 + c[3] * x3
     p1 = c[4] * eye + c[5] * x + c[6] * x2 + c[7] * x3
     p2 = c[8] * eye + c[9] * x + c[10] * x2 + c[11] * x3 + c[12] * x4
-    result = p0 + mm(x4, p1 + mm(x4, p2))
+    result = p0 + _mm(x4, p1 + _mm(x4, p2))
 
     def body(carry):
         i, r = carry
-        return i + 1.0, jnp.where(i < s, mm(r, r), r)
+        return i + 1.0, jnp.where(i < s, _mm(r, r), r)
 
     _, result = jax.lax.while_loop(lambda c: c[0] < jnp.max(s), body, (0.0, result))
     return result, ok
@@ -99,48 +93,71 @@ def default_block(n_steps: int) -> int:
     return 4 if n_steps <= 1024 else 32
 
 
-def step_response_lanes(
-    loop: LoopArrays, gains: jax.Array, n_steps: int, block: int | None = None
-) -> tuple[jax.Array, jax.Array]:
-    """Unit-step responses of ``B`` loops (no dead time), batch last.
+def _augmented(lane: LaneArrays, gains, exo):
+    """One lane's ``[[A, B exo], [0, 0]]``, ``x(0+)`` and output rows over ``[x, 1]``."""
+    law = continuous_law(gains, lane.ideal, lane.filtered, lane.tf, lane.b, lane.c, xp=jnp)
+    loop = continuous_loop(lane.plant, law, xp=jnp)
+    ns = loop.a.shape[0]
+    m = jnp.zeros((ns + 1, ns + 1)).at[:ns, :ns].set(loop.a).at[:ns, ns].set(loop.b @ exo)
+    rows = jnp.stack(
+        [
+            jnp.concatenate([loop.y_row, (loop.y_exo @ exo)[None]]),
+            jnp.concatenate([loop.u_row, (loop.u_exo @ exo)[None]]),
+        ]
+    )
+    return m, loop.jump * exo[0], rows
+
+
+def continuous_response_lanes(
+    lanes: LaneArrays,
+    gains: jax.Array,
+    exo: jax.Array,
+    n_steps: int,
+    with_u: bool = False,
+    block: int | None = None,
+) -> tuple[jax.Array, jax.Array | None, jax.Array]:
+    """Responses of ``B`` loops (no dead time) to constant steps, batch last.
 
     Args:
-      loop: leaves with a leading batch axis ``B`` (as for :func:`jax.vmap`).
-      gains: ``(B, 3)`` absolute gains ``[Kp, Ki, Kd]``.
-      n_steps: static grid length; ``y`` is sampled at ``t = 0, h, ..., n_steps h``.
+      lanes: leaves with a leading batch axis ``B`` (as for :func:`jax.vmap`).
+      gains: ``(B, 3)`` absolute gains ``[Kp, Ki, Kd]``; exo: ``(B, 2)`` steps ``[r, d]``.
+      n_steps: static grid length; outputs are sampled at ``t = 0, h, ..., n_steps h``.
+      with_u: (static) also return the controller output ``u``.
       block: samples per block of the recursion (a power of two; default
-        :func:`default_block`), as in :func:`sostiae_jax.simulate.step_response`.
+        :func:`default_block`), as in :func:`sostiae_jax.simulate.continuous_response`.
 
-    Returns ``(y (n_steps+1, B), ok (B,))``.
+    Returns ``(y (n_steps+1, B), u (n_steps+1, B) or None, ok (B,))``.
     """
     block = default_block(n_steps) if block is None else block
-    m, x0, y_row = jax.vmap(closed_loop_rows, out_axes=-1)(loop, gains)
+    m, x0, out = jax.vmap(_augmented, out_axes=-1)(lanes, gains, exo)
+    out = out if with_u else out[:1]
     ns = x0.shape[0]
-    transition, ok = expm_lanes(m * loop.h)
+    transition, ok = expm_lanes(m * lanes.h)
     # materialise: XLA's CPU fusion would otherwise recompute the exponential in every consumer
     transition = jax.lax.optimization_barrier(transition)
     ad, bd = transition[:ns, :ns], transition[:ns, ns]
-    rows = y_row[None, :ns]  # rows[j] = C Ad^j, (J, ns, B)
+    rows = out[None, :, :ns]  # rows[j] = O Ad^j, (J, outputs, ns, B)
     step_a, step_b = ad, bd
     while rows.shape[0] < block:
-        shifted = rows[:, 0, None, :] * step_a[None, 0]
+        shifted = rows[:, :, 0, None, :] * step_a[None, None, 0]
         for k in range(1, ns):
-            shifted = shifted + rows[:, k, None, :] * step_a[None, k]
+            shifted = shifted + rows[:, :, k, None, :] * step_a[None, None, k]
         rows = jnp.concatenate([rows, shifted])
-        step_b = mv(step_a, step_b) + step_b
-        step_a = mm(step_a, step_a)
+        step_b = _mv(step_a, step_b) + step_b
+        step_a = _mm(step_a, step_a)
         rows, step_a, step_b = jax.lax.optimization_barrier((rows, step_a, step_b))
     rows = rows[:block]
-    per_row = jnp.sum(rows * bd[None], axis=1)  # (block, B): C Ad^j Bd
-    constant = jnp.cumsum(per_row, axis=0) - per_row + y_row[ns][None]
+    per_row = jnp.sum(rows * bd[None, None], axis=2)  # (block, outputs, B): O Ad^j Bd
+    constant = jnp.cumsum(per_row, axis=0) - per_row + out[None, :, ns]
     n_blocks = -(-(n_steps + 1) // block)
 
     def body(x, _):
-        return jnp.clip(mv(step_a, x) + step_b, -STATE_CLIP, STATE_CLIP), x
+        return jnp.clip(_mv(step_a, x) + step_b, -STATE_CLIP, STATE_CLIP), x
 
     _, starts = jax.lax.scan(body, x0, None, length=n_blocks)  # (n_blocks, ns, B)
-    y = starts[:, None, 0, :] * rows[None, :, 0, :]
+    values = starts[:, None, None, 0, :] * rows[None, :, :, 0, :]
     for k in range(1, ns):
-        y = y + starts[:, None, k, :] * rows[None, :, k, :]
-    y = (y + constant[None]).reshape(n_blocks * block, -1)
-    return y[: n_steps + 1], ok
+        values = values + starts[:, None, None, k, :] * rows[None, :, :, k, :]
+    values = (values + constant[None]).reshape(n_blocks * block, out.shape[0], -1)
+    values = values[: n_steps + 1]
+    return values[:, 0], (values[:, 1] if with_u else None), ok

@@ -88,6 +88,36 @@ class Plant:
         s = 1j * np.asarray(omega, dtype=np.float64)
         return np.polyval(self.num, s) / np.polyval(self.den, s) * np.exp(-s * self.delay)
 
+    def poles(self) -> np.ndarray:
+        """Poles of ``G`` (roots of ``den``)."""
+        return np.roots(self.den)
+
+    def zeros(self) -> np.ndarray:
+        """Zeros of ``G`` (roots of ``num``)."""
+        return np.roots(self.num) if len(self.num) > 1 else np.zeros(0)
+
+    def zoh(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """The zero-order-hold matrices ``(phi, gamma)`` of the realisation over ``h`` seconds
+        (``x[k+1] = phi x[k] + gamma w[k]``), from one matrix exponential."""
+        n = self.order
+        augmented = np.zeros((n + 1, n + 1))
+        augmented[:n, :n] = self.a
+        augmented[:n, n] = self.b
+        transition = scipy.linalg.expm(augmented * h)
+        return transition[:n, :n], transition[:n, n]
+
+    def sampled_frequency_response(self, h: float, omega: np.ndarray) -> np.ndarray:
+        """``G_zoh(z) z^-m`` on ``z = e^{j omega h}``: the plant seen by a controller sampled
+        every ``h`` seconds through a zero-order hold, with the dead time ``m h``."""
+        phi, gamma = self.zoh(h)
+        z = np.exp(1j * np.asarray(omega, dtype=np.float64) * h)
+        eye = np.eye(self.order)
+        solved = np.linalg.solve(
+            z[:, None, None] * eye - phi, np.broadcast_to(gamma, z.shape + gamma.shape)[..., None]
+        )
+        value = solved[..., 0] @ self.c + self.d
+        return value * z ** (-int(round(self.delay / h)))
+
     def label(self) -> str:
         """A readable ``num/den`` string with the delay, for tables."""
         if self.name:

@@ -1,28 +1,27 @@
-"""The array core: closed-loop unit-step responses, differentiable in the gains.
+"""The reference simulators: closed-loop responses to constant steps, one lane, differentiable.
 
-Everything here is pure JAX on fixed shapes (no Python objects, no exceptions) and is meant to be
-``vmap``-ped over cases and starts and ``jit``-ted by the caller.
+Pure JAX on fixed shapes (no Python objects, no exceptions), meant to be ``vmap``-ped over lanes
+and ``jit``-ted by the caller, and differentiable (``jax.grad``, ``jax.jvp``) in the gains and
+the plant arrays: they build on ``jax.scipy.linalg.expm``. The fast path for loops without a
+dead time is :mod:`sostiae_jax.lanes`, which matches :func:`continuous_response` to rounding.
 
-Closed loop without dead time
------------------------------
-States ``x = [xp (n plant states), xi (integral of e), xf (derivative filter)]``, reference
-``r = 1`` for ``t > 0``. The controller output is affine in ``[x, 1]``::
+Every simulator takes a :class:`LaneArrays` (one loop), ``gains = [Kp, Ki, Kd]``, ``exo = [r,
+d]`` (constant setpoint and load steps for ``t > 0``) and the grid length, and returns ``(y, u)``
+at ``t = 0, h, ..., n_steps h`` (right limits: ``y[0] = y(0+)``, ``u[0] = u(0+)``; the ideal
+derivative's impulse at the step is not part of ``u``).
 
-    u = (Dc (1 - Cp xp) + Ki xi - (Kd/Tf) xf [PIDF] - Kd Cp Ap xp [PID])
-        / (1 + Dc Dp + Kd Cp Bp [PID])
-
-with ``Dc = Kp (+ Kd/Tf for PIDF)``. For a step the closed-loop input is constant, so the zero-order
-hold discretisation ``[[Ad, Bd], [0, 1]] = expm([[A, B], [0, 0]] h)`` is exact at the samples: the
-grid step only enters the trapezoidal integral. The ideal derivative's impulse at ``t = 0`` enters
-as the initial state jump ``xp(0+) = Bp Kd / (1 + Kd Cp Bp)``.
-
-Closed loop with an input dead time ``L = m h``
------------------------------------------------
-The plant sees ``w(t) = u(t - L)``, known from the history. Over one step the loop is open in
-``w``, so with ``w`` taken linear between samples (first-order hold; the jumps of ``u`` happen only
-at multiples of ``L``, which are samples) one block matrix exponential gives the exact transition
-for that input. The error is the interpolation error of the smooth part of ``u``, O(h^2). Left and
-right limits of ``u`` are kept at each sample so that jumps are carried exactly.
+- :func:`continuous_response`: no dead time. For a constant input the zero-order-hold
+  discretisation of the closed loop, ``[[Ad, Bd], [0, 1]] = expm([[A, B exo], [0, 0]] h)``, is
+  exact at the samples; the grid step only enters the integrals. The recursion runs in blocks
+  (a scan over block starts, one product for the samples inside), which keeps the sequential
+  part short.
+- :func:`delay_response`: an input dead time of ``delay_steps`` whole steps. The plant sees
+  ``w(t) = (u + d)(t - L)``, known from the history, so over one step the loop is open in ``w``;
+  with ``w`` linear between samples (a first-order hold; the jumps of ``u`` happen at samples)
+  one block exponential gives the transition. Error O(h^2) in the smooth part of ``u``.
+- :func:`sampled_response`: a sampled controller of period ``substeps * h`` (zero-order hold, a
+  dead time of whole periods): the discrete loop at the controller's samples, and the plant's
+  exact response between them.
 """
 
 from __future__ import annotations
@@ -33,188 +32,169 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import expm
 
+from .controller import continuous_law, sampled_law
+from .loop import PlantArrays, continuous_loop, delay_loop, sampled_loop, sampled_outputs
+
 __all__ = [
-    "LoopArrays",
-    "closed_loop_rows",
-    "step_response",
-    "delay_step_response",
+    "LaneArrays",
     "STATE_CLIP",
+    "continuous_response",
+    "delay_response",
+    "sampled_response",
+    "plant_zoh",
 ]
 
 #: States are clipped to +-STATE_CLIP so that an unstable trial point never overflows to inf.
 STATE_CLIP = 1e12
 
 
-class LoopArrays(NamedTuple):
-    """Arrays that describe one closed loop (a leading batch axis when batched).
+class LaneArrays(NamedTuple):
+    """One loop's arrays (a leading lane axis when batched).
 
-    Shapes for one case: ``a (n, n)``, ``b (n,)``, ``c (n,)``; the rest are scalars. Plants of
-    lower order are padded with decoupled, unexcited states (``a = -1`` on the diagonal).
+    ``plant``: the realisation (padded to the batch's order); ``ideal``, ``filtered``: the
+    structure's flags; ``tf``: the filter time constant (1 where unused); ``b``, ``c``: setpoint
+    and derivative weights; ``h``: the grid step (s); ``delay_steps``: the dead time in grid
+    steps (delay kernel) or in controller samples (sampled kernel), else 0; ``period``: the
+    controller's sample time (sampled kernel; 0 otherwise).
     """
 
-    a: jax.Array
+    plant: PlantArrays
+    ideal: jax.Array
+    filtered: jax.Array
+    tf: jax.Array
     b: jax.Array
     c: jax.Array
-    d: jax.Array
-    ideal: jax.Array  # 1.0 for ideal PID, else 0.0
-    filtered: jax.Array  # 1.0 for PIDF, else 0.0
-    tf: jax.Array  # derivative filter time constant (1.0 where unused)
-    h: jax.Array  # simulation step, seconds
-    delay_steps: jax.Array  # int, dead time in steps (>= 1 for the delay kernel, else 0)
+    h: jax.Array
+    delay_steps: jax.Array
+    period: jax.Array
 
 
-def _controller_terms(loop: LoopArrays, gains: jax.Array):
-    kp, ki, kd = gains[0], gains[1], gains[2]
-    tf = jnp.where(loop.filtered > 0, loop.tf, 1.0)
-    dc = kp + loop.filtered * kd / tf
-    return kp, ki, kd, tf, dc
+def _law(lane: LaneArrays, gains):
+    return continuous_law(gains, lane.ideal, lane.filtered, lane.tf, lane.b, lane.c, xp=jnp)
 
 
-def closed_loop_rows(loop: LoopArrays, gains: jax.Array):
-    """Closed loop without dead time for ``gains = [Kp, Ki, Kd]``.
-
-    Returns ``(m, x0, y_row)``: ``m`` is the ``(n+3, n+3)`` augmented matrix ``[[A, B], [0, 0]]``
-    of ``x' = A x + B`` (states ``[xp, xi, xf]``), ``x0`` the ``(n+2,)`` state at ``t = 0+`` and
-    ``y_row`` the ``(n+3,)`` row with ``y = y_row . [x, 1]``.
-    For PI and PID the filter state is decoupled (``xf' = -xf``, never excited).
-    """
-    n = loop.a.shape[0]
-    kp, ki, kd, tf, dc = _controller_terms(loop, gains)
-    del kp
-    zeros_n = jnp.zeros(n)
-    cb = loop.c @ loop.b
-    den = 1.0 + dc * loop.d + loop.ideal * kd * cb
-    # rows over [xp (n), xi, xf, 1]
-    u_row = (
-        dc * jnp.concatenate([-loop.c, jnp.array([0.0, 0.0, 1.0])])
-        + ki * jnp.concatenate([zeros_n, jnp.array([1.0, 0.0, 0.0])])
-        - loop.filtered * (kd / tf) * jnp.concatenate([zeros_n, jnp.array([0.0, 1.0, 0.0])])
-        - loop.ideal * kd * jnp.concatenate([loop.c @ loop.a, jnp.zeros(3)])
-    ) / den
-    y_row = jnp.concatenate([loop.c, jnp.zeros(3)]) + loop.d * u_row
-    e_row = jnp.concatenate([zeros_n, jnp.array([0.0, 0.0, 1.0])]) - y_row
-    xf_sel = jnp.concatenate([zeros_n, jnp.array([0.0, 1.0, 0.0])])
-    plant_rows = jnp.concatenate([loop.a, jnp.zeros((n, 3))], axis=1) + jnp.outer(loop.b, u_row)
-    filter_row = jnp.where(loop.filtered > 0, (e_row - xf_sel) / tf, -xf_sel)
-    m = jnp.concatenate(
-        [plant_rows, e_row[None, :], filter_row[None, :], jnp.zeros((1, n + 3))], axis=0
-    )
-    x0 = jnp.concatenate([loop.ideal * kd * loop.b / den, jnp.zeros(2)])
-    return m, x0, y_row
-
-
-def _powers(ad: jax.Array, bd: jax.Array, block: int):
-    """``ad^j`` and ``sum_{i<j} ad^i bd`` for ``j = 0..block-1`` by doubling (log2(block) steps)."""
+def _powers(ad, bd, block: int):
+    """``ad^j`` and ``sum_{i<j} ad^i bd`` for ``j = 0..block-1`` by doubling."""
     ns = ad.shape[0]
     powers = jnp.eye(ns)[None]
     offsets = jnp.zeros((1, ns))
     step_a, step_b = ad, bd
     while powers.shape[0] < block:
-        # x_{j+m} = ad^m x_j + (offset after m steps): append the shifted copy of what we have
         powers = jnp.concatenate([powers, jnp.einsum("ij,kjl->kil", step_a, powers)])
         offsets = jnp.concatenate([offsets, offsets @ step_a.T + step_b])
         step_a, step_b = step_a @ step_a, step_a @ step_b + step_b
     return powers[:block], offsets[:block], step_a, step_b
 
 
-def step_response(loop: LoopArrays, gains: jax.Array, n_steps: int, block: int = 32) -> jax.Array:
-    """Unit-step response ``y`` at ``t = 0, h, ..., n_steps h`` (no dead time), ``(n_steps+1,)``.
+def _blocked(x0, step_a, step_b, n_blocks: int):
+    """Block starts of ``x[k+1] = step_a x[k] + step_b`` from ``x0``: ``(n_blocks, ns)``."""
 
-    ``y[0]`` is ``y(0+)`` (non-zero for a biproper loop), as in ``control.step_response``.
-    The recursion ``x[k+1] = Ad x[k] + Bd`` is run in blocks of ``block`` (a power of two) steps:
-    a scan over block starts with ``Ad^block``, then one matrix product gives every sample
-    in every block, ``y[b block + j] = C Ad^j x[b block] + C sum_{i<j} Ad^i Bd``. That keeps the
-    sequential part ``block`` times shorter, which is what costs on a CPU.
-    """
-    m, x0, y_row = closed_loop_rows(loop, gains)
-    ns = x0.shape[0]
-    transition = expm(m * loop.h)
+    def body(x, _):
+        return jnp.clip(step_a @ x + step_b, -STATE_CLIP, STATE_CLIP), x
+
+    _, starts = jax.lax.scan(body, x0, None, length=n_blocks)
+    return starts
+
+
+def continuous_response(lane: LaneArrays, gains, exo, n_steps: int, block: int = 32):
+    """``(y, u)`` without dead time, each ``(n_steps + 1,)`` (see the module docstring)."""
+    loop = continuous_loop(lane.plant, _law(lane, gains), xp=jnp)
+    ns = loop.a.shape[0]
+    augmented = jnp.zeros((ns + 1, ns + 1)).at[:ns, :ns].set(loop.a).at[:ns, ns].set(loop.b @ exo)
+    transition = expm(augmented * lane.h)
     ad, bd = transition[:ns, :ns], transition[:ns, ns]
     powers, offsets, ad_block, bd_block = _powers(ad, bd, block)
     n_blocks = -(-(n_steps + 1) // block)
-
-    def body(x, _):
-        return jnp.clip(ad_block @ x + bd_block, -STATE_CLIP, STATE_CLIP), x
-
-    _, starts = jax.lax.scan(body, x0, None, length=n_blocks)
-    c_row = y_row[:ns]
-    gains_per_offset = jnp.einsum("i,jik->jk", c_row, powers)  # (block, ns): C Ad^j
-    constant = offsets @ c_row + y_row[ns]  # (block,)
-    y = starts @ gains_per_offset.T + constant  # (n_blocks, block)
-    return y.reshape(-1)[: n_steps + 1]
+    starts = _blocked(loop.jump * exo[0], ad_block, bd_block, n_blocks)
+    states = jnp.einsum("jik,bk->bji", powers, starts) + offsets[None]  # (blocks, block, ns)
+    states = states.reshape(-1, ns)[: n_steps + 1]
+    return states @ loop.y_row + loop.y_exo @ exo, states @ loop.u_row + loop.u_exo @ exo
 
 
-def _delay_rows(loop: LoopArrays, gains: jax.Array):
-    """Open-in-``w`` loop for the delay kernel: ``z' = F z + G w + H``, ``u = U . [z, w, 1]``."""
-    n = loop.a.shape[0]
-    kp, ki, kd, tf, dc = _controller_terms(loop, gains)
-    del kp
-    zeros_n = jnp.zeros(n)
-    # rows over [xp (n), xi, xf, w, 1]
-    y_row = jnp.concatenate([loop.c, jnp.array([0.0, 0.0]), loop.d[None], jnp.array([0.0])])
-    one = jnp.concatenate([zeros_n, jnp.array([0.0, 0.0, 0.0, 1.0])])
-    e_row = one - y_row
-    xf_sel = jnp.concatenate([zeros_n, jnp.array([0.0, 1.0, 0.0, 0.0])])
-    xi_sel = jnp.concatenate([zeros_n, jnp.array([1.0, 0.0, 0.0, 0.0])])
-    u_row = (
-        dc * e_row
-        + ki * xi_sel
-        - loop.filtered * (kd / tf) * xf_sel
-        - loop.ideal * kd * jnp.concatenate([loop.c @ loop.a, jnp.zeros(4)])
-    )
-    plant_rows = jnp.concatenate(
-        [loop.a, jnp.zeros((n, 2)), loop.b[:, None], jnp.zeros((n, 1))], axis=1
-    )
-    filter_row = jnp.where(loop.filtered > 0, (e_row - xf_sel) / tf, -xf_sel)
-    rows = jnp.concatenate([plant_rows, e_row[None, :], filter_row[None, :]], axis=0)
-    jump = jnp.concatenate([loop.ideal * kd * loop.b, jnp.zeros(2)])
-    return rows, u_row, y_row, jump
+def delay_response(lane: LaneArrays, gains, exo, n_steps: int, ring: int):
+    """``(y, u)`` with the exact input dead time ``lane.delay_steps * lane.h`` (>= 1 step).
 
-
-def delay_step_response(loop: LoopArrays, gains: jax.Array, n_steps: int, ring: int) -> jax.Array:
-    """Unit-step response with the exact input dead time ``loop.delay_steps * loop.h``.
-
-    ``ring`` (static) must exceed the largest ``delay_steps`` in the batch. Returns ``y`` at
-    ``t = 0, h, ..., n_steps h`` (right limits), shape ``(n_steps+1,)``.
+    ``ring`` (static) must exceed the largest ``delay_steps`` of the batch. The delay line holds
+    ``u + d`` with its left and right limits at each sample, so jumps are carried exactly.
     """
-    rows, u_row, y_row, jump = _delay_rows(loop, gains)
-    ns = rows.shape[0]
-    # d/dt [z, w, slope, 1] = [[F, G, 0, H], [0, 0, 1, 0], 0, 0]
+    loop = delay_loop(lane.plant, _law(lane, gains), xp=jnp)
+    r, d = exo[0], exo[1]
+    ns = loop.f.shape[0]
+    # d/dt [z, w, slope, 1] = [[F, G, 0, H r], [0, 0, 1, 0], 0, 0]
     big = jnp.zeros((ns + 3, ns + 3))
-    big = big.at[:ns, :ns].set(rows[:, :ns])
-    big = big.at[:ns, ns].set(rows[:, ns])
-    big = big.at[:ns, ns + 2].set(rows[:, ns + 1])
+    big = big.at[:ns, :ns].set(loop.f).at[:ns, ns].set(loop.g).at[:ns, ns + 2].set(loop.h * r)
     big = big.at[ns, ns + 1].set(1.0)
-    transition = expm(big * loop.h)
+    transition = expm(big * lane.h)
     phi = transition[:ns, :ns]
-    gamma_w = transition[:ns, ns]
-    gamma_s = transition[:ns, ns + 1]
-    gamma_c = transition[:ns, ns + 2]
-    m = loop.delay_steps
+    gamma_w, gamma_s, gamma_c = (
+        transition[:ns, ns],
+        transition[:ns, ns + 1],
+        transition[:ns, ns + 2],
+    )
+    m = lane.delay_steps
 
-    def u_of(z, w):
-        return u_row[:ns] @ z + u_row[ns] * w + u_row[ns + 1]
+    def row(weights, z, w):
+        return weights[:ns] @ z + weights[ns] * w + weights[ns + 1] * r
 
     def delayed(buffer, k):
         return jnp.where(k - m >= 0, buffer[jnp.mod(k - m, ring)], 0.0)
 
     def body(carry, k):
-        z, u_minus, u_plus = carry
-        w_minus, w_plus = delayed(u_minus, k), delayed(u_plus, k)
-        z_plus = z + jnp.where(k == m, 1.0, 0.0) * jump
-        um = jnp.where(k == 0, 0.0, u_of(z, w_minus))  # u(0-) = 0: the step starts at t = 0
-        up = u_of(z_plus, w_plus)
+        z, v_minus, v_plus = carry
+        w_minus, w_plus = delayed(v_minus, k), delayed(v_plus, k)
+        z_plus = z + jnp.where(k == m, r, 0.0) * loop.jump
+        # (u + d)(0-) = 0: the steps start at t = 0
+        vm = jnp.where(k == 0, 0.0, row(loop.u_row, z, w_minus) + d)
+        u = row(loop.u_row, z_plus, w_plus)
         slot = jnp.mod(k, ring)
-        u_minus = u_minus.at[slot].set(um)
-        u_plus = u_plus.at[slot].set(up)
-        w_end = delayed(u_minus, k + 1)
-        y = y_row[:ns] @ z_plus + y_row[ns] * w_plus
-        z_next = phi @ z_plus + gamma_w * w_plus + gamma_s * (w_end - w_plus) / loop.h + gamma_c
-        return (jnp.clip(z_next, -STATE_CLIP, STATE_CLIP), u_minus, u_plus), y
+        v_minus = v_minus.at[slot].set(vm)
+        v_plus = v_plus.at[slot].set(u + d)
+        w_end = delayed(v_minus, k + 1)
+        y = row(loop.y_row, z_plus, w_plus)
+        z_next = phi @ z_plus + gamma_w * w_plus + gamma_s * (w_end - w_plus) / lane.h + gamma_c
+        return (jnp.clip(z_next, -STATE_CLIP, STATE_CLIP), v_minus, v_plus), (y, u)
 
     init = (jnp.zeros(ns), jnp.zeros(ring), jnp.zeros(ring))
-    (z_last, u_minus, u_plus), ys = jax.lax.scan(body, init, jnp.arange(n_steps))
+    (z_last, _, v_plus), (ys, us) = jax.lax.scan(body, init, jnp.arange(n_steps))
     k_last = jnp.asarray(n_steps)
-    w_last = delayed(u_plus, k_last)
-    y_last = y_row[:ns] @ (z_last + jnp.where(k_last == m, 1.0, 0.0) * jump) + y_row[ns] * w_last
-    return jnp.concatenate([ys, y_last[None]])
+    w_last = delayed(v_plus, k_last)
+    z_last = z_last + jnp.where(k_last == m, r, 0.0) * loop.jump
+    y_last = row(loop.y_row, z_last, w_last)
+    u_last = row(loop.u_row, z_last, w_last)
+    return jnp.concatenate([ys, y_last[None]]), jnp.concatenate([us, u_last[None]])
+
+
+def plant_zoh(plant: PlantArrays, h, substeps: int):
+    """The plant's zero-order-hold matrices over ``j h``, ``j = 0..substeps``:
+    ``(phi (substeps+1, n, n), gamma (substeps+1, n))``."""
+    n = plant.a.shape[-1]
+    augmented = jnp.zeros((n + 1, n + 1)).at[:n, :n].set(plant.a).at[:n, n].set(plant.b)
+    transition = expm(augmented * h)
+    phi_1, gamma_1 = transition[:n, :n], transition[:n, n]
+
+    def body(carry, _):
+        phi, gamma = carry
+        return (phi_1 @ phi, phi_1 @ gamma + gamma_1), carry
+
+    _, (phis, gammas) = jax.lax.scan(body, (jnp.eye(n), jnp.zeros(n)), None, length=substeps + 1)
+    return phis, gammas
+
+
+def sampled_response(lane: LaneArrays, gains, exo, n_steps: int, substeps: int, max_delay: int):
+    """``(y, u)`` of the sampled loop on the fine grid (``substeps`` grid steps per period).
+
+    ``max_delay`` (static) bounds ``lane.delay_steps`` (the dead time in periods) in the batch.
+    ``u`` is the held controller output.
+    """
+    phis, gammas = plant_zoh(lane.plant, lane.h, substeps)
+    law = sampled_law(
+        gains, lane.ideal, lane.filtered, lane.tf, lane.period, lane.b, lane.c, xp=jnp
+    )
+    onehot = jax.nn.one_hot(lane.delay_steps, max_delay + 1, dtype=lane.h.dtype)
+    loop = sampled_loop(phis[substeps], gammas[substeps], lane.plant, law, onehot, xp=jnp)
+    rows, rows_exo = sampled_outputs(loop, lane.plant, phis[:substeps], gammas[:substeps], xp=jnp)
+    n_periods = -(-(n_steps + 1) // substeps)
+    starts = _blocked(jnp.zeros(loop.a.shape[0]), loop.a, loop.b @ exo, n_periods)
+    y = (starts @ rows.T + rows_exo @ exo).reshape(-1)[: n_steps + 1]
+    u = jnp.repeat(starts @ loop.u_row + loop.u_exo @ exo, substeps)[: n_steps + 1]
+    return y, u

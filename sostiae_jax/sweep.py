@@ -1,123 +1,145 @@
-"""Long runs that keep what they finished: the TOML sweep, a resumable result store, plots.
+"""TOML sweeps: plants x structures x a Ts/PO grid, with search and case options.
 
-A sweep config (read with ``tomllib``) names plants, structures and a Ts/PO grid::
+A sweep config (read with ``tomllib``)::
 
-    output = "sweep.csv"            # optional; -o on the command line wins
+    output = "sweep.csv"            # optional, relative to the current folder; -o wins
     [grid]
     ts = [2.0, 3.0, 4.0]            # a list, or {start = 2.0, stop = 4.0, num = 3}
     po = [1.0, 5.0]
-    [options]                        # any TuneOptions field
+    [options]                       # any TuneOptions field but optimizer and objective, and
+                                    # any case option but delay and tf, for every plant
     starts = 8
     chunk_size = 64
+    criterion = "ise"
     [[plant]]
     name = "third order"
     num = [1]
-    den = [1, 3, 3, 1]               # or expr = "exp(-0.5*s)/(s+1)^2"
+    den = [1, 3, 3, 1]              # or expr = "exp(-0.5*s)/(s+1)^2"
     delay = 0.0
-    structures = ["PI", "PID"]       # or structure = "PID"
-    tf = 0.1                         # PIDF only
-    ms_max = 1.6                     # optional limit on the maximum sensitivity
+    structures = ["PI", "PID"]      # or structure = "PID"
+    tf = 0.1                        # PIDF only
+    ms_max = 1.6                    # any case option: criterion, load_weight, setpoint_weight,
+                                    # derivative_weight, ms_max, mt_max, u_max, noise_max,
+                                    # sample_time, lower, upper
 
-Cases are every plant x structure x Ts x PO, numbered by ``case`` in that order. Results are
-written after every chunk by :class:`ResultStore`, which rewrites the whole CSV to a temporary
-file and renames it over the old one, so a killed run leaves a complete file of finished rows,
-and ``--resume`` skips exactly those.
+Cases are every plant x structure x Ts x PO, numbered by ``case`` in that order; a plant's own
+case options win over those of ``[options]``, and the command line's search flags over
+``[options]``. A misspelt key anywhere (``chunksize = 4``, say) is a one-line error that names
+the valid keys, and every value is validated as :func:`sostiae_jax.tune` validates it. Results
+are written after every chunk by :class:`~sostiae_jax.table.ResultStore`, so a killed run leaves
+a complete file of finished rows and ``--resume`` skips exactly those.
 """
 
 from __future__ import annotations
 
-import csv
-import io
-import math
-import os
+import difflib
 import sys
-import tempfile
-from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from .api import Case, make_case
+from .case import CASE_OPTIONS, Case, TuneOptions, make_case, split_options
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["ResultStore", "load_sweep", "plot_results"]
+__all__ = ["load_sweep", "Sweep", "OPTION_KEYS", "PLANT_KEYS"]
+
+_TOP_KEYS = ("output", "grid", "options", "plant")
+#: Case options that ``[options]`` may set for every plant (``delay`` and ``tf`` belong to a
+#: plant, ``name`` and ``target`` to a case).
+_SHARED_CASE_OPTIONS = tuple(k for k in CASE_OPTIONS if k not in ("name", "target", "delay", "tf"))
+#: Keys of ``[options]``: the search settings a TOML file can hold (not ``optimizer`` or
+#: ``objective``, which are Python objects) and the shared case options.
+OPTION_KEYS = (
+    tuple(k for k in TuneOptions.names() if k not in ("optimizer", "objective"))
+    + _SHARED_CASE_OPTIONS
+)
+#: Keys of a ``[[plant]]`` table.
+PLANT_KEYS = ("name", "num", "den", "expr", "structure", "structures") + tuple(
+    k for k in CASE_OPTIONS if k not in ("name", "target")
+)
 
 
-class ResultStore:
-    """Rows keyed by an integer ``case`` column, kept in a CSV file that is replaced atomically."""
+def _check_keys(table: Any, valid: tuple[str, ...], where: str) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}: must be a table of keys ({', '.join(valid)})")
+    for key in table:
+        if key not in valid:
+            close = difflib.get_close_matches(key, valid, n=1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise ValueError(f"{where}: unknown key {key!r}{hint}; valid keys: {', '.join(valid)}")
+    return table
 
-    def __init__(self, path: str, fieldnames: Sequence[str], resume: bool = False):
-        self.path = path
-        self.fieldnames = ["case", *[f for f in fieldnames if f != "case"]]
-        self.rows: dict[int, dict[str, Any]] = {}
-        if os.path.exists(path):
-            if not resume:
-                raise ValueError(
-                    f"output: {path!r} exists; pass --resume to continue it or remove it"
-                )
-            with open(path, encoding="utf-8", newline="") as stream:
-                for row in csv.DictReader(stream):
-                    try:
-                        self.rows[int(row["case"])] = row
-                    except (KeyError, ValueError):
-                        raise ValueError(
-                            f"output: {path!r} is not a results file of this command (no case "
-                            "column); choose another -o"
-                        ) from None
 
-    @property
-    def done(self) -> set[int]:
-        return set(self.rows)
-
-    def add(self, rows: Sequence[dict[str, Any]]) -> None:
-        """Add finished rows (each with a ``case`` key) and rewrite the file atomically."""
-        for row in rows:
-            self.rows[int(row["case"])] = row
-        buffer = io.StringIO()
-        writer = csv.DictWriter(
-            buffer, fieldnames=self.fieldnames, lineterminator="\n", extrasaction="ignore"
-        )
-        writer.writeheader()
-        for key in sorted(self.rows):
-            writer.writerow({k: ("" if v is None else v) for k, v in self.rows[key].items()})
-        directory = os.path.dirname(os.path.abspath(self.path))
-        handle, temporary = tempfile.mkstemp(dir=directory, prefix=".sostiae-", suffix=".csv")
-        try:
-            with os.fdopen(handle, "w", encoding="utf-8", newline="") as stream:
-                stream.write(buffer.getvalue())
-                stream.flush()
-                os.fsync(stream.fileno())
-            os.replace(temporary, self.path)
-        except BaseException:
-            if os.path.exists(temporary):
-                os.unlink(temporary)
-            raise
+def _real(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{where}: {value!r} is not a number")
+    return float(value)
 
 
 def _axis(value: Any, name: str) -> list[float]:
+    where = f"grid.{name}"
     if isinstance(value, dict):
-        try:
-            return np.linspace(
-                float(value["start"]), float(value["stop"]), int(value["num"])
-            ).tolist()
-        except (KeyError, TypeError, ValueError):
-            raise ValueError(f"grid.{name}: give a list or {{start, stop, num}}") from None
-    if isinstance(value, int | float):
-        return [float(value)]
-    if isinstance(value, list) and value:
-        return [float(v) for v in value]
-    raise ValueError(f"grid.{name}: give a non-empty list of numbers or {{start, stop, num}}")
+        _check_keys(value, ("start", "stop", "num"), where)
+        if set(value) != {"start", "stop", "num"}:
+            raise ValueError(
+                f"{where}: give all of start, stop and num, e.g. {{start = 2.0, "
+                "stop = 10.0, num = 5}"
+            )
+        count = value["num"]
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise ValueError(f"{where}: num={count!r} must be a positive integer")
+        start, stop = _real(value["start"], f"{where}.start"), _real(value["stop"], f"{where}.stop")
+        return np.linspace(start, stop, count).tolist()
+    if isinstance(value, list):
+        if not value:
+            raise ValueError(f"{where}: the list is empty; give at least one value")
+        return [_real(v, where) for v in value]
+    return [_real(value, where)]
 
 
-def load_sweep(path: str) -> tuple[list[Case], list[dict[str, Any]], dict[str, Any], str | None]:
-    """Read a sweep config; returns ``(cases, descriptions, options, output)``.
+@dataclass(frozen=True)
+class Sweep:
+    """A loaded sweep: ``cases`` (every plant x structure x Ts x PO, in that order),
+    ``descriptions`` (per case its ``case`` number, ``name``, ``structure``, ``ts``, ``po``),
+    the search ``options`` and the ``output`` path of the config (``None`` if it has none)."""
 
-    ``descriptions[i]`` holds the input columns of case ``i`` (plant name, structure, ts, po).
-    """
+    cases: list[Case]
+    descriptions: list[dict[str, Any]]
+    options: TuneOptions
+    output: str | None
+
+
+def _plant(entry: dict[str, Any], where: str) -> Any:
+    if "expr" in entry:
+        if "num" in entry or "den" in entry:
+            raise ValueError(f"{where}: give num and den, or expr, not both")
+        if not isinstance(entry["expr"], str):
+            raise ValueError(f'{where}: expr must be a string, e.g. expr = "1/(s+1)^2"')
+        return entry["expr"]
+    if "num" in entry and "den" in entry:
+        return (entry["num"], entry["den"])
+    raise ValueError(f"{where}: give num and den, or expr")
+
+
+def _structures(entry: dict[str, Any], where: str) -> list[Any]:
+    if "structure" in entry and "structures" in entry:
+        raise ValueError(f"{where}: give structure or structures, not both")
+    structures = entry.get("structures", [entry.get("structure", "PID")])
+    if isinstance(structures, str):
+        structures = [structures]
+    if not isinstance(structures, list) or not structures:
+        raise ValueError(f'{where}: structures must be a non-empty list, e.g. ["PI", "PID"]')
+    return structures
+
+
+def load_sweep(path: str, overrides: dict[str, Any] | None = None) -> Sweep:
+    """Read a sweep config (see the module docstring); ``overrides`` are search options from the
+    command line, which win over ``[options]``. Every mistake is a one-line ``ValueError``."""
     try:
         with open(path, "rb") as stream:
             config = tomllib.load(stream)
@@ -125,41 +147,37 @@ def load_sweep(path: str) -> tuple[list[Case], list[dict[str, Any]], dict[str, A
         raise ValueError(f"config: cannot read {path!r} ({error.strerror})") from None
     except tomllib.TOMLDecodeError as error:
         raise ValueError(f"config: {path!r} is not valid TOML ({error})") from None
+    _check_keys(config, _TOP_KEYS, "config")
     grid = config.get("grid", {})
-    if "ts" not in grid or "po" not in grid:
+    if not isinstance(grid, dict) or "ts" not in grid or "po" not in grid:
         raise ValueError("config: a [grid] table with ts and po is required")
+    _check_keys(grid, ("ts", "po"), "grid")
     ts_axis, po_axis = _axis(grid["ts"], "ts"), _axis(grid["po"], "po")
     plants = config.get("plant")
     if not isinstance(plants, list) or not plants:
         raise ValueError("config: give at least one [[plant]] table")
-    options = config.get("options", {})
+    raw = dict(_check_keys(config.get("options", {}), OPTION_KEYS, "[options]"))
+    shared = {k: raw.pop(k) for k in list(raw) if k in _SHARED_CASE_OPTIONS}
+    options = split_options({**raw, **(overrides or {})}, where="option")
     cases: list[Case] = []
     descriptions: list[dict[str, Any]] = []
     for number, entry in enumerate(plants, start=1):
+        where = f"plant {number}"
+        _check_keys(entry, PLANT_KEYS, where)
         name = str(entry.get("name", f"plant{number}"))
-        if "expr" in entry:
-            plant: Any = str(entry["expr"])
-        elif "num" in entry and "den" in entry:
-            plant = (entry["num"], entry["den"])
-        else:
-            raise ValueError(f"plant {number}: give num and den, or expr")
-        structures = entry.get("structures", [entry.get("structure", "PID")])
+        plant = _plant(entry, where)
+        structures = _structures(entry, where)
+        settings = {
+            **shared,
+            **{k: v for k, v in entry.items() if k in CASE_OPTIONS and k != "name"},
+        }
         for structure in structures:
             for ts in ts_axis:
                 for po in po_axis:
                     try:
-                        case = make_case(
-                            plant,
-                            ts,
-                            po,
-                            structure,
-                            tf=entry.get("tf"),
-                            delay=entry.get("delay"),
-                            name=name,
-                            ms_max=entry.get("ms_max"),
-                        )
+                        case = make_case(plant, ts, po, structure, name=name, **settings)
                     except ValueError as error:
-                        raise ValueError(f"plant {number} ({name}): {error}") from None
+                        raise ValueError(f"{where} ({name}): {error}") from None
                     cases.append(case)
                     descriptions.append(
                         {
@@ -170,80 +188,7 @@ def load_sweep(path: str) -> tuple[list[Case], list[dict[str, Any]], dict[str, A
                             "po": po,
                         }
                     )
-    return cases, descriptions, options, config.get("output")
-
-
-def plot_results(path: str, out_dir: str) -> list[str]:
-    """Figures from a results CSV (from ``tune-batch`` or ``sweep``): achieved vs requested
-    settling time and overshoot, and, per plant and structure that form a Ts x PO grid, heatmaps
-    of settling time, overshoot and IAE. Returns the paths written."""
-    from .experiments._common import pyplot
-
-    try:
-        with open(path, encoding="utf-8", newline="") as stream:
-            rows = list(csv.DictReader(stream))
-    except OSError as error:
-        raise ValueError(f"results: cannot read {path!r} ({error.strerror})") from None
-    needed = {"ts", "po", "settling_time", "overshoot", "iae"}
-    if not rows or not needed <= set(rows[0]):
-        raise ValueError(f"results: {path!r} needs the columns {', '.join(sorted(needed))}")
-
-    def number(row: dict[str, str], key: str) -> float:
-        try:
-            return float(row[key])
-        except (TypeError, ValueError):
-            return math.nan
-
-    os.makedirs(out_dir, exist_ok=True)
-    plt = pyplot()
-    groups: dict[tuple[str, str], list[dict[str, str]]] = {}
-    for row in rows:
-        groups.setdefault((row.get("name", ""), row.get("structure", "")), []).append(row)
-    files = []
-    figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
-    for (name, structure), block in groups.items():
-        label = f"{name} {structure}".strip()
-        left.scatter(
-            [number(r, "ts") for r in block],
-            [number(r, "settling_time") for r in block],
-            s=10,
-            label=label,
-        )
-        right.scatter(
-            [number(r, "po") for r in block],
-            [number(r, "overshoot") for r in block],
-            s=10,
-            label=label,
-        )
-    for axis, what in ((left, "settling time (s)"), (right, "overshoot (%)")):
-        low, high = axis.get_xlim()
-        axis.plot([low, high], [low, high], "k--", lw=1)
-        axis.set(xlabel=f"requested {what}", ylabel=f"achieved {what}")
-        axis.legend(fontsize=7)
-    figure.tight_layout()
-    files.append(os.path.join(out_dir, "achieved_vs_requested.png"))
-    figure.savefig(files[-1], dpi=100)
-    plt.close(figure)
-    for index, ((name, structure), block) in enumerate(groups.items(), start=1):
-        ts_axis = sorted({number(r, "ts") for r in block})
-        po_axis = sorted({number(r, "po") for r in block})
-        if len(ts_axis) < 2 or len(po_axis) < 2 or len(block) != len(ts_axis) * len(po_axis):
-            continue
-        figure, axes = plt.subplots(1, 3, figsize=(14, 3.8))
-        for axis, field in zip(axes, ("settling_time", "overshoot", "iae"), strict=True):
-            values = np.full((len(po_axis), len(ts_axis)), np.nan)
-            for r in block:
-                values[po_axis.index(number(r, "po")), ts_axis.index(number(r, "ts"))] = number(
-                    r, field
-                )
-            image = axis.pcolormesh(
-                ts_axis, po_axis, np.ma.masked_invalid(values), shading="nearest"
-            )
-            figure.colorbar(image, ax=axis)
-            axis.set(title=field, xlabel="requested Ts (s)", ylabel="requested PO (%)")
-        figure.suptitle(f"{name} {structure}".strip())
-        figure.tight_layout()
-        files.append(os.path.join(out_dir, f"grid_{index}.png"))
-        figure.savefig(files[-1], dpi=90)
-        plt.close(figure)
-    return files
+    output = config.get("output")
+    if output is not None and (not isinstance(output, str) or not output.strip()):
+        raise ValueError('config: output must be a file name, e.g. output = "sweep.csv"')
+    return Sweep(cases, descriptions, options, output)

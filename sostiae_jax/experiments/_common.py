@@ -1,37 +1,19 @@
-"""Shared helpers of the experiments: CSV writing, markdown tables, matplotlib set-up."""
+"""Shared helpers of the experiments: search options, markdown tables, matplotlib, CSV."""
 
 from __future__ import annotations
 
-import csv
-import os
 from collections.abc import Sequence
 from typing import Any
+
+from ..plots import pyplot
+from ..table import write_csv
+
+__all__ = ["search_options", "pyplot", "write_csv", "fmt", "markdown"]
 
 
 def search_options(quick: bool) -> dict[str, Any]:
     """Tuning options of an experiment: the defaults, or 4 starts in its quick form."""
     return {"starts": 4} if quick else {}
-
-
-def pyplot():
-    """matplotlib's pyplot on the Agg backend (no display needed)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def write_csv(path: str, rows: Sequence[dict[str, Any]]) -> str:
-    """Write dict rows (keys starting with '_' are left out); returns the path."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    keys = [k for k in rows[0] if not k.startswith("_")]
-    with open(path, "w", encoding="utf-8", newline="") as stream:
-        writer = csv.DictWriter(stream, fieldnames=keys, lineterminator="\n")
-        writer.writeheader()
-        writer.writerows({k: r[k] for k in keys} for r in rows)
-    return path
 
 
 def fmt(value: Any) -> str:

@@ -13,7 +13,8 @@ import math
 import os
 from typing import Any
 
-from ..api import evaluate_cases, make_case, tune_cases
+from ..api import evaluate_cases, tune_cases
+from ..case import make_case
 from ..plant import as_plant
 from ..rules import half_rule, simc_pi
 from ._common import markdown, pyplot, write_csv

@@ -1,0 +1,450 @@
+"""Problems -> padded, fixed-shape chunks: the one place that knows the padding rules.
+
+A *problem* is one set of gains to find: one case (``tune``, ``tune_batch``) or a family of
+member cases that share a controller (``tune_robust``). Each member is a *lane* of a chunk. A
+chunk holds up to ``chunk_size`` problems, their lanes grouped by simulator (no dead time,
+dead time, sampled controller), and for each group one :class:`GridBatch` per grid (search and
+reporting): the jitted arrays, the static :class:`~sostiae_jax.objective.KernelSpec` and the
+Gauss-Newton model's weights.
+
+Padding rules (so that few programs are compiled): problems to a power of two up to the chunk
+size (padded with copies of the first), lanes of a group likewise, the plant order to a multiple
+of 4 (decoupled states), the search grid to a multiple of 64 steps and the reporting grid to 256,
+the delay line to a power of two. :func:`plan_chunks` orders problems by simulator, options and
+grid length before cutting chunks, so that short grids are not padded to the longest.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from .case import Case, TuneOptions, gain_scale
+from .controller import structure_flags
+from .gauss_newton import Members
+from .grid import Grid, reporting_grid, resolving_step, search_grid
+from .loop import PlantArrays
+from .objective import GridArrays, KernelSpec, model_samples, model_weights
+from .plant import Plant, _realise
+from .simulate import LaneArrays
+from .target import resample_target, target_response
+
+__all__ = [
+    "Problem",
+    "Member",
+    "Prepared",
+    "GridBatch",
+    "Group",
+    "Chunk",
+    "prepare",
+    "plan_chunks",
+    "make_chunk",
+    "target_on",
+    "DEFAULT_UPPER_THETA",
+]
+
+#: Default cap on the normalised gains (see :func:`~sostiae_jax.case.gain_scale`):
+#: Kp <= 100 kappa, Ki <= 100 kappa/Ts, Kd <= 100 kappa Ts.
+DEFAULT_UPPER_THETA = 100.0
+#: Order of the Pade stand-in of a dead time, used for the pole check only (the responses are
+#: simulated with the exact delay).
+PADE_ORDER = 8
+#: Weight of the constraint penalties, per second of horizon; and how many frequencies the
+#: penalties of ``ms_max``/``mt_max`` look at during the search (log-spaced over 1e-2/Ts ..
+#: 1e2/Ts; the result is checked on the fine grid of :mod:`sostiae_jax.frequency`).
+PENALTY = 1e4
+PENALTY_POINTS = 300
+#: Samples (about) over which the Gauss-Newton model is summed on each grid.
+MODEL_SAMPLES = {"search": 256, "report": 1024}
+
+
+@dataclass(frozen=True)
+class Problem:
+    """Validated members sharing one controller, and how their objectives combine.
+
+    ``aggregate`` is ``"mean"`` (weights summing to 1; one member is the plain case) or
+    ``"max"`` (the worst member).
+    """
+
+    members: tuple[Case, ...]
+    aggregate: str = "mean"
+    weights: tuple[float, ...] = (1.0,)
+
+    @property
+    def lead(self) -> Case:
+        return self.members[0]
+
+
+@dataclass
+class Member:
+    """One lane's case, grids and simulator."""
+
+    case: Case
+    search: Grid
+    report: Grid
+    kind: str
+    stand_in: tuple[np.ndarray, np.ndarray, np.ndarray, float] = field(repr=False)
+
+    @property
+    def key(self) -> tuple:
+        if self.kind == "sampled":
+            return (self.kind, self.search.substeps, self.report.substeps)
+        return (self.kind,)
+
+
+@dataclass
+class Prepared:
+    """A problem with its members prepared, its gain scale and bounds (theta units)."""
+
+    problem: Problem
+    members: list[Member]
+    scale: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @property
+    def key(self) -> tuple:
+        """What must be equal for problems to share a chunk (simulators, optional blocks of
+        the objective, and :attr:`hard`)."""
+        cases = [m.case for m in self.members]
+        flags = (
+            any(c.load_weight > 0 for c in cases),
+            any(c.u_max is not None for c in cases),
+            any(c.ms_max is not None or c.mt_max is not None for c in cases),
+            any(c.noise_max is not None for c in cases),
+        )
+        return (tuple(sorted({m.key for m in self.members})), flags, self.hard)
+
+    @property
+    def hard(self) -> bool:
+        """Whether a member's plant has a right-half-plane pole or zero: such objectives have
+        narrow basins, which the search explores further (:mod:`sostiae_jax.search`)."""
+        return any(
+            np.any(m.case.plant.poles().real > 0.0) or np.any(m.case.plant.zeros().real > 0.0)
+            for m in self.members
+        )
+
+
+def _pade_stand_in(plant: Plant):
+    from .plant import Realisation
+
+    if plant.delay == 0.0:
+        return plant.a, plant.b, plant.c, plant.d
+    import control
+
+    num, den = control.pade(plant.delay, PADE_ORDER)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ad, bd, cd, dd = _realise(np.asarray(num), np.asarray(den))
+    n, k = plant.order, ad.shape[0]
+    a = np.zeros((n + k, n + k))
+    a[:n, :n] = plant.a
+    a[:n, n:] = np.outer(plant.b, cd)
+    a[n:, n:] = ad
+    b = np.concatenate([plant.b * dd, bd])
+    c = np.concatenate([plant.c, plant.d * cd])
+    stand_in: Realisation = (a, b, c, float(plant.d * dd))
+    return stand_in
+
+
+def _kind(case: Case) -> str:
+    if case.sample_time:
+        return "sampled"
+    return "delay" if case.plant.delay > 0.0 else "lanes"
+
+
+def prepare(problem: Problem, options: TuneOptions) -> Prepared:
+    """Grids, simulators, the shared gain scale and bounds of one problem."""
+    lead = problem.lead
+    members = []
+    for case in problem.members:
+        plant = case.plant
+        report = reporting_grid(case.horizon, plant.delay, case.sample_time)
+        resolve = resolving_step(plant.poles(), plant.zeros(), plant.delay)
+        searching = search_grid(
+            case.horizon, options.search_steps, plant.delay, case.sample_time, resolve
+        )
+        members.append(Member(case, searching, report, _kind(case), _pade_stand_in(plant)))
+    # one scale for all members: the geometric mean of their kappas (the lead's for one)
+    kappas = [gain_scale(c.plant, lead.ts)[0] for c in problem.members]
+    kappa = float(np.exp(np.mean(np.log(kappas))))
+    scale = np.array([kappa, kappa / lead.ts, kappa * lead.ts])
+    lower = np.zeros(3) if lead.lower is None else np.asarray(lead.lower) / scale
+    upper = (
+        np.full(3, DEFAULT_UPPER_THETA) if lead.upper is None else np.asarray(lead.upper) / scale
+    )
+    if lead.structure == "PI":
+        lower[2] = upper[2] = 0.0
+    if np.any(lower > upper):
+        raise ValueError("lower, upper: every lower bound must be <= its upper bound")
+    return Prepared(problem, members, scale, lower, upper)
+
+
+def plan_chunks(prepared: Sequence[Prepared], chunk_size: int, workers: int = 1) -> list[list[int]]:
+    """Indices of ``prepared`` per chunk: grouped by :attr:`Prepared.key`, ordered by grid
+    length within a group (less padding), cut into chunks of at most ``chunk_size`` (smaller
+    when ``workers > 1``, so that every worker gets work)."""
+    groups: dict[tuple, list[int]] = {}
+    for index, item in enumerate(prepared):
+        groups.setdefault(item.key, []).append(index)
+    size = chunk_size
+    if workers > 1:
+        size = max(1, min(size, -(-len(prepared) // workers)))
+    chunks = []
+    for indices in groups.values():
+        indices = sorted(
+            indices,
+            key=lambda i: (
+                max(m.report.n_steps for m in prepared[i].members),
+                max(m.search.n_steps for m in prepared[i].members),
+            ),
+        )
+        chunks += [indices[start : start + size] for start in range(0, len(indices), size)]
+    return chunks
+
+
+def _bucket(value: int, step: int) -> int:
+    return max(step, int(math.ceil(value / step)) * step)
+
+
+def _pow2(value: int) -> int:
+    return 1 << max(0, int(math.ceil(math.log2(max(1, value)))))
+
+
+def _pad_plant(realisations, n: int) -> PlantArrays:
+    a = np.stack([-np.eye(n)] * len(realisations))
+    b = np.zeros((len(realisations), n))
+    c = np.zeros((len(realisations), n))
+    d = np.zeros(len(realisations))
+    for i, (ra, rb, rc, rd) in enumerate(realisations):
+        k = ra.shape[0]
+        a[i, :k, :k] = ra
+        b[i, :k] = rb
+        c[i, :k] = rc
+        d[i] = rd
+    return PlantArrays(a, b, c, d)
+
+
+def target_on(case: Case, grid: Grid) -> np.ndarray:
+    """The target on ``grid``'s samples: eq. (3) or the user's samples, resampled."""
+    t = grid.times
+    if case.target is not None:
+        return resample_target(case.target[0], case.target[1], t)
+    return target_response(t, case.ts, case.po)
+
+
+def _trapezoid(grid: Grid, length: int) -> np.ndarray:
+    weights = np.zeros(length)
+    weights[: grid.n_steps + 1] = grid.dt
+    weights[0] = weights[grid.n_steps] = 0.5 * grid.dt
+    return weights
+
+
+def _penalty_points(case: Case) -> tuple[np.ndarray, np.ndarray]:
+    omega = np.logspace(-2.0, 2.0, PENALTY_POINTS) / case.ts
+    if case.sample_time:
+        nyquist = math.pi / case.sample_time
+        omega = np.minimum(omega, nyquist * (1.0 - 1e-9))
+        points = np.exp(1j * omega * case.sample_time)
+        return points, case.plant.sampled_frequency_response(case.sample_time, omega)
+    return 1j * omega, case.plant.frequency_response(omega)
+
+
+@dataclass
+class GridBatch:
+    """A group's lanes on one grid: device arrays, the static spec and the model weights."""
+
+    arrays: GridArrays
+    spec: KernelSpec
+    weights: np.ndarray
+    quadratic: np.ndarray | None
+    grids: list[Grid]
+
+
+def _grid_batch(members: list[Member], scales: np.ndarray, role: str, key: tuple) -> GridBatch:
+    grids = [getattr(m, role) for m in members]
+    kind = members[0].kind
+    n_plant = _bucket(max(m.case.plant.order for m in members), 4)
+    n_steps = _bucket(max(g.n_steps for g in grids), 64 if role == "search" else 256)
+    length = n_steps + 1
+    use_load, use_u, use_freq, use_noise = key[1]
+    cases = [m.case for m in members]
+    target = np.zeros((len(members), length))
+    weights = np.zeros((len(members), length))
+    trapezoid = np.zeros((len(members), length))
+    for i, (case, grid) in enumerate(zip(cases, grids, strict=True)):
+        target[i, : grid.n_steps + 1] = target_on(case, grid)
+        trapezoid[i] = _trapezoid(grid, length)
+        weights[i] = trapezoid[i]
+        if case.criterion == "itae":
+            weights[i] = trapezoid[i] * np.arange(length) * grid.dt
+    counts = np.array([g.n_steps + 1 for g in grids])
+    index, strides = model_samples(counts, MODEL_SAMPLES[role])
+    flags = np.array([structure_flags(c.structure) for c in cases])
+    substeps = grids[0].substeps
+    if kind == "sampled":
+        delay_steps = [g.delay_steps // g.substeps for g in grids]
+    else:
+        delay_steps = [g.delay_steps for g in grids]
+    lanes = LaneArrays(
+        plant=PlantArrays(
+            *(
+                jnp.asarray(x)
+                for x in _pad_plant(
+                    [(c.plant.a, c.plant.b, c.plant.c, c.plant.d) for c in cases], n_plant
+                )
+            )
+        ),
+        ideal=jnp.asarray(flags[:, 0]),
+        filtered=jnp.asarray(flags[:, 1]),
+        tf=jnp.asarray([c.tf if c.tf else 1.0 for c in cases]),
+        b=jnp.asarray([c.setpoint_weight for c in cases]),
+        c=jnp.asarray([c.derivative_weight for c in cases]),
+        h=jnp.asarray([g.dt for g in grids]),
+        delay_steps=jnp.asarray(delay_steps, dtype=jnp.int32),
+        period=jnp.asarray([c.sample_time or 0.0 for c in cases]),
+    )
+    if use_freq:
+        pairs = [_penalty_points(c) for c in cases]
+        points = np.stack([p for p, _ in pairs])
+        plant_response = np.stack([r for _, r in pairs])
+    else:
+        points = np.zeros((len(cases), 0), dtype=complex)
+        plant_response = np.zeros((len(cases), 0), dtype=complex)
+    arrays = GridArrays(
+        lanes=lanes,
+        target=jnp.asarray(target),
+        weights=jnp.asarray(weights),
+        trapezoid=jnp.asarray(trapezoid),
+        quadratic=jnp.asarray([1.0 if c.criterion == "ise" else 0.0 for c in cases]),
+        load_weight=jnp.asarray([c.load_weight for c in cases]),
+        u_limit=jnp.asarray([c.u_max or 0.0 for c in cases]),
+        ms_max=jnp.asarray([c.ms_max or 0.0 for c in cases]),
+        mt_max=jnp.asarray([c.mt_max or 0.0 for c in cases]),
+        noise_max=jnp.asarray([c.noise_max or 0.0 for c in cases]),
+        penalty=jnp.asarray([PENALTY * c.horizon for c in cases]),
+        points=jnp.asarray(points),
+        plant_response=jnp.asarray(plant_response),
+        scale=jnp.asarray(scales),
+        model_index=jnp.asarray(index),
+    )
+    spec = KernelSpec(
+        kind=kind,
+        n_steps=n_steps,
+        ring=_pow2(max(g.delay_steps for g in grids) + 2) if kind == "delay" else 0,
+        substeps=substeps,
+        max_delay=max(delay_steps) if kind == "sampled" else 0,
+        use_load=use_load,
+        use_u=use_u,
+        use_freq=use_freq,
+        use_noise=use_noise,
+    )
+    model_w, model_q = model_weights(arrays, spec, strides, -(-counts // strides))
+    all_l1 = not (use_u or use_freq or use_noise) and not any(c.criterion == "ise" for c in cases)
+    return GridBatch(arrays, spec, model_w, None if all_l1 else model_q, grids)
+
+
+@dataclass
+class Group:
+    """The lanes of one simulator in a chunk: ``slots[l] = (problem, member)`` per lane."""
+
+    slots: list[tuple[int, int]]
+    search: GridBatch
+    report: GridBatch
+    members: list[Member]
+    loops: Any = None  # the host arrays of the eigenvalue check, built when first needed
+
+    def batch(self, role: str) -> GridBatch:
+        return self.search if role == "search" else self.report
+
+
+@dataclass
+class Chunk:
+    """Padded problems and their groups of lanes; bounds and scales per problem."""
+
+    items: list[Prepared]
+    size: int
+    groups: list[Group]
+    lower: np.ndarray
+    upper: np.ndarray
+    scale: np.ndarray
+    member_count: int
+    hard: bool = False
+
+    def members(self, points: int) -> Members | None:
+        """The problem -> lane map for ``points`` points per problem (lanes point-major in
+        each group, groups one after the other); ``None`` when every problem is one lane of a
+        single group, in order."""
+        if self.member_count == 1 and len(self.groups) == 1:
+            return None
+        width = self.member_count
+        lanes = np.zeros((points, self.size, width), dtype=int)
+        weights = np.zeros((points, self.size, width))
+        offset = 0
+        for group in self.groups:
+            count = len(group.slots)
+            for lane, (problem, member) in enumerate(group.slots):
+                for g in range(points):
+                    lanes[g, problem, member] = offset + g * count + lane
+                    weights[g, problem, member] = self._weights[problem][member]
+            offset += points * count
+        maximum = np.array([item.problem.aggregate == "max" for item in self._padded])
+        return Members(
+            lanes.reshape(points * self.size, width),
+            weights.reshape(points * self.size, width),
+            np.tile(maximum, points),
+        )
+
+    @property
+    def _padded(self) -> list[Prepared]:
+        return self.items + [self.items[0]] * (self.size - len(self.items))
+
+    @property
+    def _weights(self) -> list[tuple[float, ...]]:
+        return [item.problem.weights for item in self._padded]
+
+
+def make_chunk(items: list[Prepared], chunk_size: int) -> Chunk:
+    """Pad ``items`` (problems of one :func:`plan_chunks` key) to a fixed-shape chunk."""
+    size = max(min(_pow2(len(items)), _pow2(chunk_size)), len(items))
+    padded = items + [items[0]] * (size - len(items))
+    key = items[0].key
+    hard = items[0].hard
+    by_key: dict[tuple, list[tuple[int, int]]] = {}
+    for p, item in enumerate(padded):
+        for m, member in enumerate(item.members):
+            by_key.setdefault(member.key, []).append((p, m))
+    groups = []
+    for slots in by_key.values():
+        lanes = (
+            _pow2(len(slots))
+            if len(by_key) > 1 or any(len(item.members) > 1 for item in items)
+            else len(slots)
+        )
+        slots = slots + [slots[0]] * (lanes - len(slots))
+        members = [padded[p].members[m] for p, m in slots]
+        scales = np.stack([padded[p].scale for p, _ in slots])
+        groups.append(
+            Group(
+                slots=slots,
+                search=_grid_batch(members, scales, "search", key),
+                report=_grid_batch(members, scales, "report", key),
+                members=members,
+            )
+        )
+    return Chunk(
+        items=items,
+        size=size,
+        groups=groups,
+        lower=np.stack([item.lower for item in padded]),
+        upper=np.stack([item.upper for item in padded]),
+        scale=np.stack([item.scale for item in padded]),
+        member_count=max(len(item.members) for item in padded),
+        hard=hard,
+    )

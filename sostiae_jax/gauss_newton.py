@@ -1,0 +1,227 @@
+"""A batched projected Gauss-Newton method for sums of weighted L1 and L2 residuals (NumPy).
+
+The objective of one lane is ``f = sum_i w_i |r_i|^p_i`` (``p_i`` 1 or 2, see
+:mod:`sostiae_jax.objective`); around the current point ``r(d) = r + J d``. A step minimises that
+linearised objective by iteratively reweighted least squares: with ``Omega_i = w_i / |r_i(d)|``
+for L1 rows and ``2 w_i`` for L2 rows, the model's gradient is ``J' Omega r(d)`` and its
+(majorising) Hessian ``J' Omega J``, and a few Newton solves of that model converge to the
+minimiser of the linearised problem (for L1 rows this is IRLS, for L2 rows Gauss-Newton).
+
+A *problem* may have several member lanes (robust tuning, :mod:`sostiae_jax.robust`): one set of
+gains, every member's loop. ``aggregate = mean`` minimises ``sum_m w_m f_m`` (the members' models
+add up); ``aggregate = max`` minimises ``max_m f_m``, which is nonsmooth where members tie: each
+step minimises the smooth maximum ``tau log sum_m exp(phi_m(d)/tau)`` of the members' linearised
+objectives by Newton steps on its exact curvature (which has the cross-member term
+``(sum lambda g g' - g_bar g_bar') / tau`` that makes ties solvable), with ``tau`` shrinking to
+``1e-4`` of the objective, so that the step converges to the true minimax of the model.
+
+:func:`projected_gauss_newton` iterates with backtracking, per problem, and never lets the
+objective rise. On the paper's plants it reaches the optimum in about 30 iterations where
+projected Adam needed hundreds and BFGS stalls at the L1 objective's kinks
+(``benchmarks/README.md``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from .objective import Linearisation
+
+__all__ = ["Members", "aggregate", "gauss_newton_step", "projected_gauss_newton"]
+
+#: Floor on ``|r|`` in the reweighting of L1 rows (response units).
+IRLS_FLOOR = 1e-9
+#: Reweighted solves per step (the default; robust max problems use at least MAX_INNER).
+INNER_ITERATIONS = 4
+MAX_INNER = 8
+#: Levenberg damping (relative to the diagonal) of those solves.
+DAMPING = 1e-6
+#: The smooth maximum's temperature, relative to the objective: from TAU_START to TAU_END.
+TAU_START = 1e-2
+TAU_END = 1e-4
+_PAIRS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+
+
+class Members(NamedTuple):
+    """Which lanes make up each problem: ``lanes (P, M)`` indices into the lane axis (padding
+    slots point anywhere and have weight 0), ``weights (P, M)`` (mean: summing to 1), and
+    ``maximum (P,)``: True where the problem's objective is the members' maximum."""
+
+    lanes: np.ndarray
+    weights: np.ndarray
+    maximum: np.ndarray
+
+
+def aggregate(values: np.ndarray, members: Members | None) -> np.ndarray:
+    """Per-problem objective ``(P,)`` from per-lane values ``(K,)``: the weighted mean of the
+    members, or their maximum."""
+    if members is None:
+        return values
+    gathered = values[members.lanes]
+    valid = members.weights > 0
+    mean = np.sum(np.where(valid, gathered, 0.0) * members.weights, axis=1)
+    worst = np.max(np.where(valid, gathered, -np.inf), axis=1)
+    return np.where(members.maximum, worst, mean)
+
+
+def _gradient(lin_g: np.ndarray, f: np.ndarray, members: Members | None) -> np.ndarray:
+    if members is None:
+        return lin_g
+    gathered = lin_g[members.lanes]  # (P, M, 3)
+    weights = members.weights[..., None]
+    mean = np.sum(np.where(weights > 0, gathered, 0.0) * weights, axis=1)
+    values = np.where(members.weights > 0, f[members.lanes], -np.inf)
+    worst = np.take_along_axis(gathered, np.argmax(values, axis=1)[:, None, None], axis=1)[:, 0]
+    return np.where(members.maximum[:, None], worst, mean)
+
+
+def _lane_model(e, jac, weights, quadratic, d_lane):
+    """Per lane at the step ``d_lane (K, 3)``: Hessian ``(K, 3, 3)``, gradient ``(K, 3)`` and
+    value ``(K,)`` of the linearised objective (IRLS weights from ``r(d)``)."""
+    count = d_lane.shape[0]
+    d_model = d_lane.astype(e.dtype)
+    r = e + (jac[0] * d_model[:, 0] + jac[1] * d_model[:, 1] + jac[2] * d_model[:, 2])
+    magnitude = np.abs(r)
+    floor = e.dtype.type(IRLS_FLOOR)
+    if quadratic is None:
+        omega = weights / np.maximum(magnitude, floor)
+        value = np.einsum("nk,nk->k", weights, magnitude)
+    else:
+        omega = np.where(quadratic, 2.0 * weights, weights / np.maximum(magnitude, floor))
+        value = np.einsum(
+            "nk,nk->k", weights, np.where(quadratic, magnitude * magnitude, magnitude)
+        )
+    weighted = jac * omega
+    hessian = np.empty((count, 3, 3))
+    for i, j in _PAIRS:
+        hessian[:, i, j] = hessian[:, j, i] = np.einsum("nk,nk->k", weighted[i], jac[j])
+    gradient = np.einsum("ink,nk->ki", weighted, r).astype(np.float64)
+    return hessian, gradient, value.astype(np.float64)
+
+
+def _solve(hessian, gradient, free):
+    eye = np.eye(3)
+    diag = np.einsum("kii->ki", hessian)
+    scale = np.maximum(diag, 1e-12 * diag.max(axis=1, keepdims=True) + 1e-300)
+    system = hessian + DAMPING * scale[:, :, None] * eye
+    system = free[:, :, None] * system * free[:, None, :] + (1 - free)[:, :, None] * eye
+    system = np.where(np.isfinite(system), system, 0.0) + 1e-300 * eye
+    rhs = free * np.where(np.isfinite(gradient), gradient, 0.0)
+    return -np.linalg.solve(system, rhs[..., None])[..., 0]
+
+
+Model = tuple[Linearisation, np.ndarray, "np.ndarray | None"]
+
+
+def gauss_newton_step(
+    models: Sequence[Model],
+    theta: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    members: Members | None = None,
+    inner: int = INNER_ITERATIONS,
+) -> np.ndarray:
+    """A step ``d (P, 3)`` that minimises the linearised (aggregate) objective.
+
+    ``models`` holds, per group of lanes, ``(lin, weights, quadratic)``: the linearisation of
+    its ``K_g`` lanes (flattened) and the model rows' weights and L2 flags ``(n_g, K_g)``
+    (``quadratic=None``: every row L1, the paper's objective). Lanes are numbered group after
+    group. ``theta``, ``lower``, ``upper`` are ``(P, 3)`` per problem and ``members`` maps
+    problems to lanes (``None``: one group, lane ``k`` is problem ``k``). A gain on a bound
+    whose descent direction points out of the box is held.
+    """
+    arrays = []
+    for lin, weights, quadratic in models:
+        count = np.asarray(lin.f).size
+        e = np.asarray(lin.r).reshape(-1, count)
+        arrays.append((e, np.asarray(lin.jac).reshape(3, -1, count), weights, quadratic))
+    f_lanes = np.concatenate([np.asarray(lin.f).reshape(-1) for lin, _, _ in models])
+    g_lanes = np.concatenate([np.asarray(lin.g).reshape(-1, 3) for lin, _, _ in models])
+    g = _gradient(g_lanes, f_lanes, members)
+    pinned = (lower >= upper) | ((theta <= lower) & (g > 0)) | ((theta >= upper) & (g < 0))
+    free = (~pinned).astype(np.float64)
+    robust_max = members is not None and bool(np.any(members.maximum))
+    steps = max(inner, MAX_INNER) if robust_max else inner
+    d = np.zeros_like(theta)
+    owner = np.arange(f_lanes.size)
+    if members is not None:
+        owner = np.zeros(f_lanes.size, dtype=int)
+        valid = members.weights > 0
+        owner[members.lanes[valid]] = np.nonzero(valid)[0]
+    with np.errstate(all="ignore"):
+        for iteration in range(steps):
+            d_lane = d[owner]
+            parts, start = [], 0
+            for e, jac, weights, quadratic in arrays:
+                count = e.shape[1]
+                parts.append(_lane_model(e, jac, weights, quadratic, d_lane[start : start + count]))
+                start += count
+            hessian, gradient, value = (np.concatenate(p) for p in zip(*parts, strict=True))
+            if members is None:
+                d = d + _solve(hessian, gradient, free)
+                continue
+            w = members.weights[..., None]
+            h_m, g_m = hessian[members.lanes], gradient[members.lanes]
+            mean_h = np.sum(w[..., None] * h_m, axis=1)
+            mean_g = np.sum(w * g_m, axis=1)
+            if robust_max:
+                v = np.where(members.weights > 0, value[members.lanes], -np.inf)
+                top = np.max(v, axis=1, keepdims=True)
+                fraction = iteration / max(1, steps - 1)
+                tau = TAU_START * (TAU_END / TAU_START) ** fraction
+                tau = tau * np.maximum(np.abs(top), 1e-300)
+                lam = np.exp((v - top) / tau)
+                lam = lam / np.sum(lam, axis=1, keepdims=True)
+                g_bar = np.sum(lam[..., None] * g_m, axis=1)
+                spread = np.einsum("pm,pmi,pmj->pij", lam, g_m, g_m)
+                spread = spread - np.einsum("pi,pj->pij", g_bar, g_bar)
+                h_max = np.sum(lam[..., None, None] * h_m, axis=1) + spread / tau[..., None]
+                maximum = members.maximum
+                mean_h = np.where(maximum[:, None, None], h_max, mean_h)
+                mean_g = np.where(maximum[:, None], g_bar, mean_g)
+            d = d + _solve(mean_h, mean_g, free)
+    return np.where(np.isfinite(d), d, -g)
+
+
+def projected_gauss_newton(
+    evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    theta0: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    iterations: int,
+    patience: int = 4,
+    tolerance: float = 1e-10,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Batched projected Gauss-Newton with backtracking.
+
+    ``evaluate(theta (P, 3)) -> (f (P,), step (P, 3))`` evaluates every problem at once (one
+    jitted call). Each tries ``clip(theta + alpha step, lower, upper)``; the trial is kept only if
+    ``f`` falls (so ``f`` never rises) and then brings the next step with it; otherwise ``alpha``
+    is quartered. ``alpha`` doubles (up to 1) after a success. A problem has converged after
+    ``patience`` tries in a row that gained less than ``tolerance`` relative and is then frozen
+    (so that its result does not depend on the rest of its batch); the loop ends when every
+    problem has converged, or after ``iterations`` evaluations. Returns ``(theta, f,
+    evaluations)``.
+    """
+    theta = np.clip(np.asarray(theta0, dtype=np.float64), lower, upper)
+    f, step = evaluate(theta)
+    alpha = np.ones(theta.shape[0])
+    stalls = np.where(np.isfinite(f), 0, patience)
+    done = 0
+    for iteration in range(1, iterations + 1):
+        if np.all(stalls >= patience):
+            break
+        done = iteration
+        trial = np.clip(theta + alpha[:, None] * step, lower, upper)
+        f_t, step_t = evaluate(trial)
+        accept = np.isfinite(f_t) & (f_t < f) & (stalls < patience)
+        gained = accept & (f - f_t > tolerance * np.abs(f))
+        stalls = np.where(gained, 0, stalls + 1)
+        theta = np.where(accept[:, None], trial, theta)
+        f = np.where(accept, f_t, f)
+        step = np.where(accept[:, None], step_t, step)
+        alpha = np.where(accept, np.minimum(1.0, 2.0 * alpha), alpha * 0.25)
+    return theta, f, done

@@ -1,0 +1,288 @@
+"""Arrays -> results: every reported figure of a chunk, and the status of each case.
+
+For the gains the search chose, the responses on the reporting grid (setpoint and load step,
+``y`` and ``u``; :func:`sostiae_jax.objective.simulate_runs`), then per lane, batched where it
+pays: the objective and its parts, MATLAB ``stepinfo`` figures (:mod:`sostiae_jax.stepinfo`),
+margins, Ms and Mt (:mod:`sostiae_jax.frequency`), the poles and stability
+(:mod:`sostiae_jax.stability`, with the exact-delay Nyquist test), the control effort, and the
+status. A robust problem's members are reported one by one and aggregated.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from .batching import Chunk, Group, Member, target_on
+from .case import TuneOptions
+from .controller import frequency_response, high_frequency_gain, law_for
+from .interrupt import check
+from .objective import simulate_runs
+from .result import BatchResult, RobustResult, Status, TuneResult
+from .search import SearchOutcome
+from .stability import loop_batch, loop_poles, stability_margin
+
+__all__ = ["report_chunk", "criterion_value", "LIMIT_TOLERANCE"]
+
+#: A result whose Ms, Mt, peak |u| or high-frequency gain exceeds its limit by more than this
+#: fraction gets the matching ``*_limit_exceeded`` status.
+LIMIT_TOLERANCE = 0.01
+
+
+def criterion_value(criterion: str, t: np.ndarray, error: np.ndarray) -> float:
+    """The trapezoidal IAE, ISE or ITAE of ``error`` on ``t``."""
+    if criterion == "ise":
+        integrand = error * error
+    elif criterion == "itae":
+        integrand = t * np.abs(error)
+    else:
+        integrand = np.abs(error)
+    return float(np.trapezoid(integrand, t))
+
+
+def _final_value(case, gains: np.ndarray) -> float:
+    """The closed loop's DC gain from the setpoint, ``G F / (1 + G C)`` at ``s -> 0``."""
+    omega = 1e-9 / case.ts
+    law = law_for(
+        gains,
+        case.structure,
+        case.tf,
+        case.sample_time,
+        case.setpoint_weight,
+        case.derivative_weight,
+    )
+    if case.sample_time:
+        point = np.exp(1j * omega * case.sample_time)
+        plant = case.plant.sampled_frequency_response(case.sample_time, np.array([omega]))[0]
+    else:
+        point = 1j * omega
+        plant = case.plant.frequency_response(np.array([omega]))[0]
+    c, f = frequency_response(law, np.array([point]))
+    value = complex(plant * f[0] / (1.0 + plant * c[0]))
+    return float(value.real) if math.isfinite(value.real) else 1.0
+
+
+class _Figures:
+    """The batched figures of a group's lanes at their final gains (frequency domain, the
+    exact-delay stability decision, step figures)."""
+
+    def __init__(self, members: list[Member], gains: np.ndarray, stable: np.ndarray, runs):
+        from .frequency import margins_of_cases, nyquist_of_cases
+        from .stepinfo import step_info
+
+        cases = [m.case for m in members]
+        self.margins = margins_of_cases(cases, gains)
+        self.stable = stable.copy()
+        delayed = [i for i, c in enumerate(cases) if c.plant.delay > 0.0 and not c.sample_time]
+        if delayed:
+            nyquist = nyquist_of_cases([cases[i] for i in delayed], gains[delayed])
+            for k, i in enumerate(delayed):  # decide on the exact delay where it is conclusive
+                if nyquist.conclusive[k]:
+                    self.stable[i] = bool(nyquist.stable[k])
+        grids = [m.report for m in members]
+        length = runs[0].shape[0]
+        t = np.zeros((len(members), length))
+        for i, grid in enumerate(grids):
+            t[i, : grid.n_steps + 1] = grid.times
+        finals = np.array([_final_value(c, g) for c, g in zip(cases, gains, strict=True)])
+        counts = np.array([g.n_steps + 1 for g in grids])
+        self.step = step_info(t, runs[0].T, finals, count=counts)
+
+    def margin(self, lane: int):
+        from .frequency import Margins
+
+        return Margins(*(float(np.asarray(v)[lane]) for v in self.margins))
+
+
+def _member_result(
+    member: Member,
+    gains: np.ndarray,
+    theta: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    runs: tuple[np.ndarray, np.ndarray, np.ndarray],
+    figures: _Figures,
+    lane: int,
+    poles: np.ndarray,
+    starts: int,
+    iterations: int,
+) -> TuneResult:
+    case, grid = member.case, member.report
+    count = grid.n_steps + 1
+    t = grid.times
+    y, u, y_load = (np.asarray(r[:count]) for r in runs)
+    y_target = target_on(case, grid)
+    kp, ki = float(gains[0]), float(gains[1])
+    kd = float(gains[2]) if case.structure != "PI" else 0.0
+    gains = np.array([kp, ki, kd])
+    stable = bool(figures.stable[lane])
+    robust = figures.margin(lane)
+    law = law_for(
+        gains,
+        case.structure,
+        case.tf,
+        case.sample_time,
+        case.setpoint_weight,
+        case.derivative_weight,
+    )
+    noise_gain = float(high_frequency_gain(law, bool(case.sample_time)))
+    load_iae = float(np.trapezoid(np.abs(y_load), t))
+    objective = criterion_value(case.criterion, t, y_target - y) + case.load_weight * load_iae
+    if stable:
+        peak = float(np.max(np.abs(u)))
+        variation = float(np.sum(np.abs(np.diff(u))))
+        info = {
+            key: float(np.asarray(figures.step[key])[lane])
+            for key in ("settling_time", "overshoot", "rise_time")
+        }
+        at_cap = np.any((theta >= upper * (1 - 1e-9)) & (upper > lower))
+        status = Status.GAIN_AT_UPPER_BOUND if at_cap else Status.SUCCESSFUL
+        for limit, value, code in (
+            (case.noise_max, noise_gain, Status.NOISE_LIMIT_EXCEEDED),
+            (case.u_max, peak, Status.U_LIMIT_EXCEEDED),
+            (case.mt_max, robust.mt, Status.MT_LIMIT_EXCEEDED),
+            (case.ms_max, robust.ms, Status.MS_LIMIT_EXCEEDED),
+        ):
+            if limit is not None and value > limit * (1.0 + LIMIT_TOLERANCE):
+                status = code
+        if not np.any(gains != 0.0):
+            status = Status.ZERO_GAINS
+    else:
+        peak = variation = math.inf
+        info = {"settling_time": math.inf, "overshoot": math.inf, "rise_time": math.inf}
+        status = Status.NO_STABLE_SOLUTION
+    return TuneResult(
+        plant=case.plant,
+        structure=case.structure,
+        ts=case.ts,
+        po=case.po,
+        kp=kp,
+        ki=ki,
+        kd=kd,
+        tf=case.tf,
+        objective=objective,
+        iae=float(np.trapezoid(np.abs(1.0 - y), t)),
+        settling_time=info["settling_time"],
+        overshoot=info["overshoot"],
+        rise_time=info["rise_time"],
+        poles=poles,
+        stable=bool(stable),
+        status=status,
+        dt=grid.dt,
+        starts=starts,
+        iterations=iterations,
+        t=t,
+        y=y,
+        y_target=y_target,
+        margins=robust,
+        ms_max=case.ms_max,
+        peak_control=peak,
+        control_variation=variation,
+        criterion=case.criterion,
+        load_iae=load_iae,
+        load_peak=float(np.max(np.abs(y_load))),
+        setpoint_weight=case.setpoint_weight,
+        derivative_weight=case.derivative_weight,
+        sample_time=case.sample_time,
+        mt_max=case.mt_max,
+        u_max=case.u_max,
+        noise_max=case.noise_max,
+        noise_gain=noise_gain,
+        load_weight=case.load_weight,
+        u=u,
+        y_load=y_load,
+    )
+
+
+def _is_pi(group: Group) -> np.ndarray:
+    return np.array([m.case.structure == "PI" for m in group.members])
+
+
+def _group_runs(group: Group, gains: np.ndarray):
+    check()
+    batch = group.report
+    spec = batch.spec._replace(use_load=False, use_u=False, use_freq=False, use_noise=False)
+    y, u, y_load = simulate_runs(batch.arrays, jnp.asarray(gains), spec)
+    return np.asarray(y), np.asarray(u), np.asarray(y_load)
+
+
+def _robust_status(results: list[TuneResult]) -> Status:
+    if not all(r.stable for r in results):
+        return Status.NO_STABLE_SOLUTION
+    order = (
+        Status.MS_LIMIT_EXCEEDED,
+        Status.MT_LIMIT_EXCEEDED,
+        Status.U_LIMIT_EXCEEDED,
+        Status.NOISE_LIMIT_EXCEEDED,
+        Status.GAIN_AT_UPPER_BOUND,
+        Status.ZERO_GAINS,
+    )
+    found = {r.status for r in results}
+    for status in order:
+        if status in found:
+            return status
+    return Status.SUCCESSFUL
+
+
+def report_chunk(
+    chunk: Chunk, outcome: SearchOutcome, options: TuneOptions, starts: int | None = None
+) -> list[Any]:
+    """A :class:`TuneResult` (or :class:`RobustResult`) per real problem of ``chunk``."""
+    starts = options.starts if starts is None else starts
+    member_results: dict[tuple[int, int], TuneResult] = {}
+    for group in chunk.groups:
+        if group.loops is None:
+            group.loops = loop_batch(group.members)
+        problems = np.array([p for p, _ in group.slots])
+        gains = outcome.theta[problems] * chunk.scale[problems]
+        runs = _group_runs(group, gains)
+        stable = stability_margin(group.loops, gains[:, None, :])[:, 0] < 0.0
+        pd_gains = np.where(_is_pi(group)[:, None] * np.array([False, False, True]), 0.0, gains)
+        figures = _Figures(group.members, pd_gains, stable, runs)
+        for lane, (problem, member) in enumerate(group.slots):
+            if problem >= len(chunk.items) or (problem, member) in member_results:
+                continue
+            poles = loop_poles(group.loops, gains[lane], lane)
+            member_results[(problem, member)] = _member_result(
+                group.members[lane],
+                gains[lane],
+                outcome.theta[problem],
+                chunk.lower[problem],
+                chunk.upper[problem],
+                (runs[0][:, lane], runs[1][:, lane], runs[2][:, lane]),
+                figures,
+                lane,
+                poles,
+                starts,
+                outcome.evaluations,
+            )
+    results: list[Any] = []
+    for index, item in enumerate(chunk.items):
+        members = [member_results[(index, m)] for m in range(len(item.members))]
+        if len(members) == 1 and item.problem.aggregate == "mean":
+            results.append(members[0])
+            continue
+        values = np.array([r.objective for r in members])
+        if item.problem.aggregate == "max":
+            objective = float(np.max(values))
+        else:
+            objective = float(np.dot(np.asarray(item.problem.weights), values))
+        lead = members[0]
+        results.append(
+            RobustResult(
+                structure=lead.structure,
+                kp=lead.kp,
+                ki=lead.ki,
+                kd=lead.kd,
+                tf=lead.tf,
+                aggregate=item.problem.aggregate,
+                objective=objective,
+                stable=all(r.stable for r in members),
+                status=_robust_status(members),
+                members=BatchResult(members),
+            )
+        )
+    return results

@@ -1,0 +1,197 @@
+"""Running many problems: chunk scheduling, execution in this process or on an executor,
+streaming results, progress.
+
+:func:`tune_problems` prepares every problem, cuts chunks (:func:`sostiae_jax.batching.plan_chunks`)
+and runs them: one after another in this process, or submitted to a
+``concurrent.futures.Executor`` (``workers=N`` creates a local pool of spawned processes;
+``executor=`` takes any executor: a Dask ``Client(...).get_executor()``, an ``mpi4py``
+``MPIPoolExecutor``, a ``ProcessPoolExecutor``). Results stream back as chunks finish: each
+finished chunk is handed to ``on_chunk(indices, results)`` once (so a caller can write its rows
+atomically as they come) and the progress bar moves; the return value is in input order. The
+package never shuts down an executor it was given. Ctrl-C (:mod:`sostiae_jax.interrupt`) stops
+the run after the current jitted call: the pending chunks are cancelled, the package's own
+worker processes are stopped, and :class:`~sostiae_jax.interrupt.Interrupted` (a
+``KeyboardInterrupt``) propagates; every chunk finished before it has been handed over.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
+from typing import Any
+
+from .batching import Prepared, Problem, make_chunk, plan_chunks, prepare
+from .case import Case, TuneOptions
+from .interrupt import check, deferred_sigint
+from .report import report_chunk
+from .search import search_chunk
+
+__all__ = ["tune_problems", "run_chunk", "OnChunk"]
+
+OnChunk = Callable[[list[int], list[Any]], None]
+
+
+def run_chunk(items: Sequence[Prepared], options: TuneOptions) -> list[Any]:
+    """Search and report one chunk of prepared problems (in this process)."""
+    chunk = make_chunk(list(items), options.chunk_size)
+    outcome = search_chunk(chunk, options)
+    return report_chunk(chunk, outcome, options)
+
+
+def _run_problems(problems: Sequence[Problem], options: TuneOptions) -> list[Any]:
+    """What a worker runs: prepare and tune one chunk of problems."""
+    return run_chunk([prepare(problem, options) for problem in problems], options)
+
+
+def _worker_init(environments: Any) -> None:
+    """Give a worker process of ``workers=N`` its own environment before JAX's backend starts
+    there, and leave Ctrl-C to the parent (it stops the run; the workers are then stopped).
+
+    If the parent's ``__main__`` imported the package (so jax is already imported in this
+    spawned process), ``JAX_PLATFORMS`` is read too late by jax itself: it is then applied to
+    jax's config, which works as long as no backend has started.
+    """
+    import signal
+    import sys
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    env = environments.get()
+    os.environ.update(env)
+    if "jax" in sys.modules and "JAX_PLATFORMS" in env:
+        import jax
+
+        jax.config.update("jax_platforms", env["JAX_PLATFORMS"])
+    from ._setup import configure_jax
+
+    configure_jax()
+
+
+def _local_pool(workers: int, worker_env: Sequence[dict[str, str]] | None) -> Executor:
+    context = multiprocessing.get_context("spawn")
+    environments = context.Queue()
+    for env in worker_env or [{}] * workers:
+        environments.put(dict(env))
+    return ProcessPoolExecutor(
+        workers, mp_context=context, initializer=_worker_init, initargs=(environments,)
+    )
+
+
+def _parallelism(executor: Executor) -> int:
+    for attribute in ("_max_workers", "max_workers"):
+        value = getattr(executor, attribute, None)
+        if isinstance(value, int) and value > 0:
+            return value
+    client = getattr(executor, "_client", None)
+    if client is not None:
+        try:
+            return max(1, sum(client.nthreads().values()))
+        except Exception:  # noqa: BLE001 - a cluster that cannot say how big it is
+            return 2
+    return 2
+
+
+def tune_problems(
+    problems: Sequence[Problem],
+    options: TuneOptions,
+    *,
+    progress: bool = False,
+    on_chunk: OnChunk | None = None,
+    workers: int = 1,
+    worker_env: Sequence[dict[str, str]] | None = None,
+    executor: Executor | None = None,
+) -> list[Any]:
+    """Tune ``problems`` in chunks; results in input order (see the module docstring).
+
+    ``workers > 1`` runs chunks in that many spawned processes (each compiles its own programs,
+    so this pays off on long runs and on machines with more cores than one XLA computation
+    uses); ``worker_env``, one mapping per worker, is put into each worker's environment before
+    JAX starts there (e.g. ``CUDA_VISIBLE_DEVICES``). ``executor`` submits chunks to an executor
+    the caller owns.
+    """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers={workers!r}: must be a positive integer")
+    if worker_env is not None and len(worker_env) != workers:
+        raise ValueError(
+            f"worker_env: give one mapping per worker ({workers}), got {len(worker_env)}"
+        )
+    if executor is not None:
+        if not isinstance(executor, Executor):
+            raise ValueError(
+                f"executor: {type(executor).__name__} is not a concurrent.futures.Executor; "
+                "pass e.g. distributed.Client(...).get_executor() or a ProcessPoolExecutor"
+            )
+        if workers != 1:
+            raise ValueError("workers, executor: give one of them (the executor has workers)")
+    prepared = [prepare(problem, options) for problem in problems]
+    parallel = workers if executor is None else _parallelism(executor)
+    chunks = plan_chunks(prepared, options.chunk_size, parallel)
+    results: list[Any] = [None] * len(prepared)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(prepared), unit="case", desc="tuning")
+
+    def finished(indices: list[int], chunk_results: list[Any]) -> None:
+        for index, result in zip(indices, chunk_results, strict=True):
+            results[index] = result
+        if on_chunk is not None:
+            on_chunk(indices, chunk_results)
+        if bar is not None:
+            bar.update(len(indices))
+
+    try:
+        with deferred_sigint():
+            if executor is None and workers == 1:
+                for indices in chunks:
+                    check()
+                    finished(indices, run_chunk([prepared[i] for i in indices], options))
+            else:
+                own = executor is None
+                pool = _local_pool(workers, worker_env) if executor is None else executor
+                try:
+                    _stream(pool, chunks, problems, options, finished)
+                except BaseException:
+                    if own:
+                        _stop(pool)
+                    raise
+                if own:
+                    pool.shutdown(wait=True)
+    finally:
+        if bar is not None:
+            bar.close()
+    return results
+
+
+def _stop(pool: Executor) -> None:
+    """Stop the package's own pool at once: cancel what waits, end the running workers."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+
+
+def _stream(pool: Executor, chunks, problems, options, finished) -> None:
+    """Submit every chunk, hand results over as they finish, cancel the rest on an error."""
+    pending: dict[Future, list[int]] = {
+        pool.submit(_run_problems, [problems[i] for i in indices], options): indices
+        for indices in chunks
+    }
+    try:
+        while pending:
+            done, _ = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
+            check()
+            for future in done:
+                finished(pending.pop(future), future.result())
+    except BaseException:
+        for future in pending:
+            future.cancel()
+        raise
+
+
+def problems_of(cases: Sequence[Case]) -> list[Problem]:
+    """One single-member problem per case."""
+    return [Problem((case,)) for case in cases]
