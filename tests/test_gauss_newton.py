@@ -1,0 +1,165 @@
+"""The Gauss-Newton step and loop on problems with known minimisers (no simulator involved)."""
+
+import numpy as np
+import pytest
+
+from sostiae_jax.gauss_newton import (
+    Members,
+    aggregate,
+    gauss_newton_step,
+    projected_gauss_newton,
+)
+from sostiae_jax.objective import Linearisation
+
+
+def _linear_problem(d_true, count=4, n=200, seed=0):
+    """r(d) = r0 + J d with r0 = -J d_true: zero residual at d_true, a known L1 minimiser."""
+    rng = np.random.default_rng(seed)
+    jac = rng.normal(size=(3, n, 1, count))
+    r0 = -np.einsum("ink,ki->nk", jac[:, :, 0], d_true)[:, None, :]
+    lin = Linearisation(
+        f=np.abs(r0).sum(axis=0) * 0.01,
+        g=np.einsum("ink,nk->ki", jac[:, :, 0], np.sign(r0[:, 0]))[None] * 0.01,
+        r=r0,
+        jac=jac,
+    )
+    return lin, np.full((n, count), 0.01)
+
+
+def test_step_solves_a_zero_residual_l1_problem():
+    d_true = np.array([[0.3, -0.2, 0.5], [1.0, 2.0, -1.0], [0.0, 0.1, 0.0], [-0.4, 0.4, 0.2]])
+    lin, weights = _linear_problem(d_true)
+    box = (np.full((4, 3), -10.0), np.full((4, 3), 10.0))
+    step = gauss_newton_step([(lin, weights, None)], np.zeros((4, 3)), *box, inner=8)
+    # IRLS converges linearly (about 4x per solve); the outer iteration carries on from there
+    np.testing.assert_allclose(step, d_true, atol=1e-4)
+
+
+def test_step_solves_a_least_squares_problem_in_one_solve():
+    # L2 rows: the linearised problem is quadratic, so one solve is exact
+    rng = np.random.default_rng(2)
+    jac = rng.normal(size=(3, 50, 1, 2))
+    r0 = rng.normal(size=(50, 1, 2))
+    weights = rng.uniform(0.5, 2.0, size=(50, 2))
+    lin = Linearisation(np.zeros((1, 2)), np.zeros((1, 2, 3)), r0, jac)
+    box = (np.full((2, 3), -1e3), np.full((2, 3), 1e3))
+    step = gauss_newton_step(
+        [(lin, weights, np.ones((50, 2), bool))], np.zeros((2, 3)), *box, inner=1
+    )
+    for k in range(2):
+        a = jac[:, :, 0, k].T * np.sqrt(weights[:, k])[:, None]
+        expected, *_ = np.linalg.lstsq(a, -r0[:, 0, k] * np.sqrt(weights[:, k]), rcond=None)
+        np.testing.assert_allclose(step[k], expected, rtol=1e-5)
+
+
+def test_step_holds_gains_on_their_bounds():
+    d_true = np.array([[0.3, -0.2, 0.5]] * 4)
+    lin, weights = _linear_problem(d_true)
+    lower, upper = np.zeros((4, 3)), np.full((4, 3), 10.0)
+    upper[:, 2] = 0.0  # Kd fixed (PI); Ki on its lower bound wants to decrease
+    step = gauss_newton_step([(lin, weights, None)], np.zeros((4, 3)), lower, upper)
+    assert np.all(step[:, 1] == 0.0) and np.all(step[:, 2] == 0.0)
+    assert np.all(step[:, 0] > 0.0)
+
+
+def _two_members(n=120, seed=4):
+    """Two lanes, each an L1 objective of linear residuals ``r_m = r0_m + J_m d`` (residuals
+    spread over many rows, as over the time samples of a response)."""
+    rng = np.random.default_rng(seed)
+    jac = rng.normal(size=(3, n, 1, 2))
+    r0 = rng.normal(size=(n, 1, 2)) + np.array([1.0, -1.0])
+    weights = np.full((n, 2), 1.0 / n)
+    f = np.abs(r0[:, 0]).mean(axis=0)[None]
+    g = np.einsum("ink,nk->ki", jac[:, :, 0], np.sign(r0[:, 0]))[None] / n
+    return Linearisation(f, g, r0, jac), weights
+
+
+def _lp_minimax(lin, weights, member_weights=None):
+    """The exact minimiser of max_m (or the weighted mean) of sum_k w |r0 + J d| by linear
+    programming (scipy.optimize.linprog): an independent reference."""
+    import scipy.optimize
+
+    n = lin.r.shape[0]
+    jac, r0 = lin.jac[:, :, 0], lin.r[:, 0]
+    # variables: d (3), t, s (n x 2 absolute values)
+    count = 4 + 2 * n
+    c = np.zeros(count)
+    rows, rhs = [], []
+    for m in range(2):
+        for k in range(n):
+            for sign in (1.0, -1.0):  # s_km >= sign (r0 + J d)
+                row = np.zeros(count)
+                row[:3] = sign * jac[:, k, m]
+                row[4 + m * n + k] = -1.0
+                rows.append(row)
+                rhs.append(-sign * r0[k, m])
+    if member_weights is None:
+        c[3] = 1.0
+        for m in range(2):  # sum_k w s_km <= t
+            row = np.zeros(count)
+            row[4 + m * n : 4 + (m + 1) * n] = weights[:, m]
+            row[3] = -1.0
+            rows.append(row)
+            rhs.append(0.0)
+    else:
+        for m in range(2):
+            c[4 + m * n : 4 + (m + 1) * n] = member_weights[m] * weights[:, m]
+    bounds = [(-10, 10)] * 3 + [(None, None)] + [(0, None)] * (2 * n)
+    result = scipy.optimize.linprog(c, A_ub=np.array(rows), b_ub=np.array(rhs), bounds=bounds)
+    return result.x[:3], result.fun
+
+
+def _values(lin, weights, d):
+    r = lin.r[:, 0] + np.einsum("ink,i->nk", lin.jac[:, :, 0], d)
+    return np.sum(weights * np.abs(r), axis=0)
+
+
+def test_robust_max_step_goes_to_the_minimax_point():
+    lin, weights = _two_members()
+    _, expected = _lp_minimax(lin, weights)
+    members = Members(np.array([[0, 1]]), np.array([[0.5, 0.5]]), np.array([True]))
+    box = (np.full((1, 3), -10.0), np.full((1, 3), 10.0))
+    step = gauss_newton_step([(lin, weights, None)], np.zeros((1, 3)), *box, members, inner=8)
+    values = _values(lin, weights, step[0])
+    # the tie is found: both members are at the minimax value (a mean design would not be)
+    assert max(values) == pytest.approx(expected, rel=2e-3)
+    assert abs(values[0] - values[1]) < 5e-3 * expected
+
+
+def test_robust_mean_step_minimises_the_weighted_mean():
+    lin, weights = _two_members()
+    _, expected = _lp_minimax(lin, weights, member_weights=(0.8, 0.2))
+    members = Members(np.array([[0, 1]]), np.array([[0.8, 0.2]]), np.array([False]))
+    box = (np.full((1, 3), -10.0), np.full((1, 3), 10.0))
+    step = gauss_newton_step([(lin, weights, None)], np.zeros((1, 3)), *box, members, inner=12)
+    assert np.dot([0.8, 0.2], _values(lin, weights, step[0])) == pytest.approx(expected, rel=1e-3)
+
+
+def test_aggregate():
+    values = np.array([1.0, 4.0, 2.0, np.inf])
+    members = Members(
+        np.array([[0, 1], [2, 3], [2, 0]]),
+        np.array([[0.25, 0.75], [1.0, 0.0], [0.5, 0.5]]),
+        np.array([False, True, True]),
+    )
+    np.testing.assert_allclose(aggregate(values, members), [3.25, 2.0, 2.0])
+    assert aggregate(values, None) is values
+
+
+def test_projected_gauss_newton_never_rises_and_respects_bounds():
+    """f = sum |theta - a| with overshooting steps toward a; the box cuts the minimiser."""
+    a = np.array([[0.5, -1.0, 2.0], [3.0, 0.2, 0.1]])
+    lower, upper = np.zeros((2, 3)), np.full((2, 3), 1.0)
+    history = []
+
+    def evaluate(theta):
+        f = np.abs(theta - a).sum(axis=1)
+        history.append(f)
+        return f, 2.0 * (a - theta)  # overshooting steps: the backtracking must cut them
+
+    theta, f, evaluations = projected_gauss_newton(evaluate, np.full((2, 3), 0.9), lower, upper, 60)
+    assert np.all((theta >= lower) & (theta <= upper))
+    np.testing.assert_allclose(theta, np.clip(a, lower, upper), atol=1e-6)
+    best = np.minimum.accumulate(np.array(history), axis=0)
+    assert np.all(f <= best[-1] + 1e-15)
+    assert evaluations < 60  # converged problems stop the loop
