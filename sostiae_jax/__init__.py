@@ -16,6 +16,7 @@ from .controller import STRUCTURES, controller_tf, reference_tf  # noqa: E402
 from .expr import PlantExpression, parse_expression, parse_plant_expression  # noqa: E402
 from .plant import Plant, as_plant  # noqa: E402
 from .result import RESULT_KEYS, BatchResult, RobustResult, Status, TuneResult  # noqa: E402
+from .robust import RobustBatch, plant_family, tune_robust, tune_robust_batch  # noqa: E402
 from .target import damping_ratio, natural_frequency, target_response, target_tf  # noqa: E402
 
 __version__ = "0.2.0"
@@ -27,6 +28,7 @@ __all__ = [
     "Plant",
     "PlantExpression",
     "RESULT_KEYS",
+    "RobustBatch",
     "RobustResult",
     "STRUCTURES",
     "Status",
@@ -43,10 +45,13 @@ __all__ = [
     "natural_frequency",
     "parse_expression",
     "parse_plant_expression",
+    "plant_family",
     "reference_tf",
     "target_response",
     "target_tf",
     "tune",
     "tune_batch",
     "tune_cases",
+    "tune_robust",
+    "tune_robust_batch",
 ]

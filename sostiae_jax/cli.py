@@ -70,14 +70,20 @@ def _add_running(parser: argparse.ArgumentParser, parallel: bool = True) -> None
     group = parser.add_argument_group("running")
     if parallel:
         group.add_argument(
-            "--workers", type=int, default=None, help="local processes tuning chunks in parallel"
+            "--workers",
+            type=int,
+            default=None,
+            metavar="N",
+            help="tune chunks in N local processes (spawned; a process that dies is replaced and "
+            "its chunks rerun)",
         )
         group.add_argument(
             "--scheduler",
             default=None,
             metavar="ADDRESS",
-            help="a Dask scheduler (tcp://host:8786 or a scheduler JSON file); needs the "
-            "'dask' extra",
+            help="tune chunks on the workers of a Dask cluster: its scheduler's address "
+            '(tcp://host:8786) or scheduler JSON file; needs pip install "sostiae-jax[dask]"; '
+            "not with --workers",
         )
     bar = group.add_mutually_exclusive_group()
     bar.add_argument(
@@ -116,6 +122,36 @@ def _build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--json", action="store_true", help="print one JSON object")
     _add_flags(tune, _CASE_FLAGS, "case")
     _add_running(tune, parallel=False)
+
+    robust = commands.add_parser(
+        "tune-robust",
+        help="tune one controller for a plant family",
+        description="One PI/PID/PIDF for every member plant: repeat --plant for the members, or "
+        "give one --plant with named parameters and a --param range per parameter "
+        "(NAME=LOW:HIGH:NUM, NAME=VALUE, or NAME=V1,V2,... for samples). Minimises the worst "
+        "(--aggregate max) or the mean member objective; prints a table, or JSON with --json.",
+    )
+    robust.add_argument(
+        "--plant",
+        action="append",
+        required=True,
+        metavar="EXPR",
+        help="a member plant, an expression in s (repeat for each member)",
+    )
+    robust.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=RANGE",
+        help="a parameter of the one --plant: k=0.8:1.25:3 (3 points), k=1.0, k=0.8,1.0,1.3",
+    )
+    robust.add_argument("--ts", type=float, required=True, help="target settling time, s")
+    robust.add_argument("--po", type=float, required=True, help="target overshoot, percent")
+    robust.add_argument("--aggregate", default="max", help="max (worst member, default) or mean")
+    robust.add_argument("--weights", default=None, help="member weights for mean, e.g. '1 2 1'")
+    robust.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_flags(robust, [f for f in _CASE_FLAGS if f[1] != "delay"], "case (every member)")
+    _add_running(robust, parallel=False)
 
     batch = commands.add_parser(
         "tune-batch",
@@ -212,20 +248,27 @@ def _check_running(args: argparse.Namespace) -> None:
 
 
 def _executor(args: argparse.Namespace):
-    """``(workers, executor, close)`` from --workers / --scheduler."""
+    """``(workers, executor, close)`` from --workers / --scheduler: a local pool of N processes,
+    or an executor on the Dask cluster of the scheduler (:mod:`sostiae_jax.cluster`), with the
+    client's ``close``."""
     _check_running(args)
     workers = 1 if args.workers is None else args.workers
     if args.scheduler is None:
         return workers, None, None
-    try:
-        from .cluster import connect
-    except ModuleNotFoundError as error:
-        if error.name != f"{__package__}.cluster":
-            raise
-        raise ValueError("--scheduler: not available in this version; use --workers N") from None
+    from .cluster import connect
 
-    client = connect(args.scheduler)
-    return 1, client.get_executor(pure=False), client.close
+    client = connect(args.scheduler, name="--scheduler")
+    try:
+        if not client.nthreads():
+            print(
+                f"sostiae-jax: warning: --scheduler {args.scheduler}: no workers yet; the chunks "
+                "wait until workers join",
+                file=sys.stderr,
+            )
+        return 1, client.get_executor(pure=False), client.close
+    except BaseException:
+        client.close()
+        raise
 
 
 def _print_table(record: dict[str, Any], out) -> None:
@@ -274,6 +317,85 @@ def _test_hold(rows_stored: int) -> None:
     print(f"sostiae-jax: test hold: {rows_stored} rows stored", file=sys.stderr, flush=True)
     while not interrupt.requested():
         time.sleep(0.01)
+
+
+def _family_from_flags(args: argparse.Namespace) -> list[Any]:
+    """Members from repeated --plant, or one --plant and its --param ranges or samples."""
+    from .robust import plant_family
+
+    if not args.param:
+        return list(args.plant)
+    if len(args.plant) != 1:
+        raise ValueError("--param: give one --plant with parameters, or several --plant, not both")
+    ranges: dict[str, Any] = {}
+    samples: dict[str, Any] = {}
+    for text in args.param:
+        name, sep, value = text.partition("=")
+        name = name.strip()
+        if not sep or not name or not value.strip():
+            raise ValueError(f"--param {text!r}: give NAME=LOW:HIGH:NUM, NAME=VALUE or NAME=V1,V2")
+        try:
+            if ":" in value:
+                parts = [float(v) for v in value.split(":")]
+                if len(parts) not in (2, 3):
+                    raise ValueError
+                ranges[name] = tuple(parts)
+            elif "," in value:
+                samples[name] = [float(v) for v in value.split(",")]
+            else:
+                ranges[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--param {text!r}: the values must be numbers") from None
+    if samples and ranges:
+        fixed = {k: v for k, v in ranges.items() if isinstance(v, float)}
+        if len(fixed) != len(ranges):
+            raise ValueError("--param: give ranges (a:b:n) or samples (v1,v2,...), not both")
+        count = len(next(iter(samples.values())))
+        samples.update({k: [v] * count for k, v in fixed.items()})
+        ranges = {}
+    if samples:
+        return plant_family(args.plant[0], samples=samples)
+    return plant_family(args.plant[0], **ranges)
+
+
+def _command_tune_robust(args: argparse.Namespace) -> int:
+    from .robust import tune_robust
+    from .table import parse_coefficients
+
+    members = _family_from_flags(args)
+    values = _values(args, [f for f in _CASE_FLAGS if f[1] != "delay"])
+    structure = values.pop("structure", "PID")
+    weights = None if args.weights is None else parse_coefficients(args.weights, "weights")
+    search = _values(args, _SEARCH_FLAGS)
+    result = tune_robust(
+        members,
+        args.ts,
+        args.po,
+        structure,
+        aggregate=args.aggregate,
+        weights=weights,
+        progress=_progress(args),
+        **values,
+        **search,
+    )
+    record = result.to_dict()
+    if args.json:
+        print(json.dumps(record))
+        return EXIT_OK
+    members_table = record.pop("members")
+    _print_table(record, sys.stdout)
+    print(
+        "\nmember           objective       iae  settling  overshoot    ms  stable", file=sys.stdout
+    )
+    for member, row in zip(result.members, members_table, strict=True):
+        print(
+            f"{member.name[:14]:14s}  {row['objective'] or float('nan'):10.5g} "
+            f"{row['iae'] or float('nan'):9.4g} {row['settling_time'] or float('inf'):9.4g} "
+            f"{row['overshoot'] if row['overshoot'] is not None else float('inf'):10.4g} "
+            f"{row['ms'] or float('nan'):5.3g}  {row['stable']}",
+            file=sys.stdout,
+        )
+    return EXIT_OK
 
 
 def _read_text(path: str, what: str) -> str:
@@ -356,8 +478,8 @@ def _command_tune_batch(args: argparse.Namespace) -> int:
 
 
 def _command_sweep(args: argparse.Namespace) -> int:
-    from .api import tune_cases
     from .result import RESULT_KEYS
+    from .runner import tune_problems
     from .sweep import load_sweep
     from .table import ResultStore
 
@@ -367,25 +489,32 @@ def _command_sweep(args: argparse.Namespace) -> int:
     if not output:
         raise ValueError("output: give -o RESULTS.csv or 'output = ...' in the config")
     keys = [k for k in RESULT_KEYS if k not in ("name", "structure", "ts", "po")]
+    families = any("members" in d for d in sweep.descriptions)
     columns = ["case", "name", "structure", "ts", "po", *keys]
+    if families:
+        columns += ["members", "aggregate"]
     store = ResultStore(output, columns, resume=args.resume)
-    todo = [i for i in range(len(sweep.cases)) if i not in store.done]
+    total = len(sweep.problems)
+    todo = [i for i in range(total) if i not in store.done]
     if not todo:
-        print(f"sostiae-jax: {output}: all {len(sweep.cases)} cases are done", file=sys.stderr)
+        print(f"sostiae-jax: {output}: all {total} cases are done", file=sys.stderr)
         return EXIT_OK
 
     def finished(indices: list[int], results: list[Any]) -> None:
         rows = []
         for i, result in zip(indices, results, strict=True):
             values = result.to_dict()
-            rows.append({**sweep.descriptions[todo[i]], **{k: values[k] for k in keys}})
+            figures = {k: values.get(k) for k in keys}
+            if "members" in values:  # a family: its worst member's IAE with its shared figures
+                figures["iae"] = max(m["iae"] or float("inf") for m in values["members"])
+            rows.append({**sweep.descriptions[todo[i]], **figures})
         store.add(rows)
         _test_hold(len(store.rows))
 
     workers, executor, close = _executor(args)
     try:
-        tune_cases(
-            [sweep.cases[i] for i in todo],
+        tune_problems(
+            [sweep.problems[i] for i in todo],
             sweep.options,
             progress=_progress(args),
             on_chunk=finished,
@@ -395,10 +524,7 @@ def _command_sweep(args: argparse.Namespace) -> int:
     finally:
         if close is not None:
             close()
-    print(
-        f"sostiae-jax: wrote {len(store.rows)} of {len(sweep.cases)} cases to {output}",
-        file=sys.stderr,
-    )
+    print(f"sostiae-jax: wrote {len(store.rows)} of {total} cases to {output}", file=sys.stderr)
     return EXIT_OK
 
 
@@ -436,6 +562,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     handlers = {
         "tune": _command_tune,
+        "tune-robust": _command_tune_robust,
         "tune-batch": _command_tune_batch,
         "reproduce": _command_reproduce,
         "sweep": _command_sweep,

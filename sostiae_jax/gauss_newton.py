@@ -9,11 +9,12 @@ minimiser of the linearised problem (for L1 rows this is IRLS, for L2 rows Gauss
 
 A *problem* may have several member lanes (robust tuning, :mod:`sostiae_jax.robust`): one set of
 gains, every member's loop. ``aggregate = mean`` minimises ``sum_m w_m f_m`` (the members' models
-add up); ``aggregate = max`` minimises ``max_m f_m``, which is nonsmooth where members tie: each
-step minimises the smooth maximum ``tau log sum_m exp(phi_m(d)/tau)`` of the members' linearised
-objectives by Newton steps on its exact curvature (which has the cross-member term
-``(sum lambda g g' - g_bar g_bar') / tau`` that makes ties solvable), with ``tau`` shrinking to
-``1e-4`` of the objective, so that the step converges to the true minimax of the model.
+add up); ``aggregate = max`` minimises ``max_m f_m``, which is nonsmooth where members tie.
+Each reweighting majorises every member's linearised objective by its IRLS quadratic ``q_m`` (``q_m >= phi_m``,
+equal at the current step) and minimises ``max_m q_m`` (so the model's maximum never rises):
+Newton steps with a backtracking line search on the smooth maximum ``tau log sum_m
+exp(q_m/tau)``, whose curvature has the cross-member term ``(sum lambda g g' - g_bar g_bar') /
+tau`` that makes ties solvable, with ``tau`` shrinking from 1e-2 to 1e-4 of the objective.
 
 :func:`projected_gauss_newton` iterates with backtracking, per problem, and never lets the
 objective rise. On the paper's plants it reaches the optimum in about 30 iterations where
@@ -34,14 +35,17 @@ __all__ = ["Members", "aggregate", "gauss_newton_step", "projected_gauss_newton"
 
 #: Floor on ``|r|`` in the reweighting of L1 rows (response units).
 IRLS_FLOOR = 1e-9
-#: Reweighted solves per step (the default; robust max problems use at least MAX_INNER).
+#: Reweighted solves per step.
 INNER_ITERATIONS = 4
-MAX_INNER = 8
 #: Levenberg damping (relative to the diagonal) of those solves.
 DAMPING = 1e-6
-#: The smooth maximum's temperature, relative to the objective: from TAU_START to TAU_END.
+#: The smooth maximum's temperature, relative to the objective: from TAU_START to TAU_END in
+#: TAU_STEPS stages of NEWTON_STEPS line-searched Newton steps.
 TAU_START = 1e-2
 TAU_END = 1e-4
+TAU_STEPS = 5
+NEWTON_STEPS = 3
+_ALPHAS = 0.5 ** np.arange(12)
 _PAIRS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
 
@@ -104,13 +108,58 @@ def _lane_model(e, jac, weights, quadratic, d_lane):
 
 def _solve(hessian, gradient, free):
     eye = np.eye(3)
-    diag = np.einsum("kii->ki", hessian)
-    scale = np.maximum(diag, 1e-12 * diag.max(axis=1, keepdims=True) + 1e-300)
-    system = hessian + DAMPING * scale[:, :, None] * eye
-    system = free[:, :, None] * system * free[:, None, :] + (1 - free)[:, :, None] * eye
+    diag = np.einsum("...ii->...i", hessian)
+    scale = np.maximum(diag, 1e-12 * diag.max(axis=-1, keepdims=True) + 1e-300)
+    system = hessian + DAMPING * scale[..., :, None] * eye
+    system = free[..., :, None] * system * free[..., None, :] + (1 - free)[..., :, None] * eye
     system = np.where(np.isfinite(system), system, 0.0) + 1e-300 * eye
     rhs = free * np.where(np.isfinite(gradient), gradient, 0.0)
     return -np.linalg.solve(system, rhs[..., None])[..., 0]
+
+
+def _smooth_max(q, tau):
+    top = np.max(q, axis=-1, keepdims=True)
+    return top[..., 0] + tau * np.log(np.sum(np.exp((q - top) / tau[..., None]), axis=-1))
+
+
+def _minimax_of_quadratics(value, gradient, hessian, valid, free):
+    """The step ``delta (P, 3)`` that minimises ``max_m q_m(delta)``, ``q_m = value_m + g_m . d
+    + d' H_m d / 2`` over the members ``valid (P, M)`` (see the module docstring)."""
+    problems = value.shape[0]
+    delta = np.zeros((problems, 3))
+    scale = np.maximum(np.max(np.where(valid, np.abs(value), 0.0), axis=1), 1e-300)
+    floor = np.where(valid, 0.0, -np.inf)
+
+    def quadratics(d):
+        hd = np.einsum("pmij,pj->pmi", hessian, d)
+        q = value + np.einsum("pmi,pi->pm", gradient, d) + 0.5 * np.einsum("pmi,pi->pm", hd, d)
+        return q + floor, gradient + hd
+
+    for tau_rel in np.geomspace(TAU_START, TAU_END, TAU_STEPS):
+        tau = tau_rel * scale
+        for _ in range(NEWTON_STEPS):
+            q, dq = quadratics(delta)
+            lam = np.exp((q - np.max(q, axis=1, keepdims=True)) / tau[:, None])
+            lam = lam / np.sum(lam, axis=1, keepdims=True)
+            g_bar = np.einsum("pm,pmi->pi", lam, dq)
+            spread = np.einsum("pm,pmi,pmj->pij", lam, dq, dq) - np.einsum(
+                "pi,pj->pij", g_bar, g_bar
+            )
+            curvature = np.einsum("pm,pmij->pij", lam, hessian) + spread / tau[:, None, None]
+            step = _solve(curvature, g_bar, free)
+            current = _smooth_max(q, tau)
+            slope = np.einsum("pi,pi->p", g_bar, step)
+            accepted = np.zeros(problems, dtype=bool)
+            best = delta.copy()
+            for alpha in _ALPHAS:  # Armijo backtracking, per problem
+                trial = delta + alpha * step
+                ok = ~accepted & (
+                    _smooth_max(quadratics(trial)[0], tau) <= current + 1e-4 * alpha * slope
+                )
+                best = np.where(ok[:, None], trial, best)
+                accepted |= ok
+            delta = best
+    return delta
 
 
 Model = tuple[Linearisation, np.ndarray, "np.ndarray | None"]
@@ -144,7 +193,7 @@ def gauss_newton_step(
     pinned = (lower >= upper) | ((theta <= lower) & (g > 0)) | ((theta >= upper) & (g < 0))
     free = (~pinned).astype(np.float64)
     robust_max = members is not None and bool(np.any(members.maximum))
-    steps = max(inner, MAX_INNER) if robust_max else inner
+    steps = inner
     d = np.zeros_like(theta)
     owner = np.arange(f_lanes.size)
     if members is not None:
@@ -152,7 +201,7 @@ def gauss_newton_step(
         valid = members.weights > 0
         owner[members.lanes[valid]] = np.nonzero(valid)[0]
     with np.errstate(all="ignore"):
-        for iteration in range(steps):
+        for _ in range(steps):
             d_lane = d[owner]
             parts, start = [], 0
             for e, jac, weights, quadratic in arrays:
@@ -165,24 +214,13 @@ def gauss_newton_step(
                 continue
             w = members.weights[..., None]
             h_m, g_m = hessian[members.lanes], gradient[members.lanes]
-            mean_h = np.sum(w[..., None] * h_m, axis=1)
-            mean_g = np.sum(w * g_m, axis=1)
+            step = _solve(np.sum(w[..., None] * h_m, axis=1), np.sum(w * g_m, axis=1), free)
             if robust_max:
-                v = np.where(members.weights > 0, value[members.lanes], -np.inf)
-                top = np.max(v, axis=1, keepdims=True)
-                fraction = iteration / max(1, steps - 1)
-                tau = TAU_START * (TAU_END / TAU_START) ** fraction
-                tau = tau * np.maximum(np.abs(top), 1e-300)
-                lam = np.exp((v - top) / tau)
-                lam = lam / np.sum(lam, axis=1, keepdims=True)
-                g_bar = np.sum(lam[..., None] * g_m, axis=1)
-                spread = np.einsum("pm,pmi,pmj->pij", lam, g_m, g_m)
-                spread = spread - np.einsum("pi,pj->pij", g_bar, g_bar)
-                h_max = np.sum(lam[..., None, None] * h_m, axis=1) + spread / tau[..., None]
-                maximum = members.maximum
-                mean_h = np.where(maximum[:, None, None], h_max, mean_h)
-                mean_g = np.where(maximum[:, None], g_bar, mean_g)
-            d = d + _solve(mean_h, mean_g, free)
+                worst = _minimax_of_quadratics(
+                    value[members.lanes], g_m, h_m, members.weights > 0, free
+                )
+                step = np.where(members.maximum[:, None], worst, step)
+            d = d + step
     return np.where(np.isfinite(d), d, -g)
 
 

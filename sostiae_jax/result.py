@@ -456,6 +456,8 @@ class RobustResult:
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict: :data:`ROBUST_KEYS` and ``members`` (a list of member records)."""
         record = {key: _json_value(getattr(self, key)) for key in ROBUST_KEYS}
+        if self.structure != "PIDF":
+            record["tf"] = None
         record["members"] = self.members.records()
         return record
 

@@ -21,8 +21,19 @@ A sweep config (read with ``tomllib``)::
     ms_max = 1.6                    # any case option: criterion, load_weight, setpoint_weight,
                                     # derivative_weight, ms_max, mt_max, u_max, noise_max,
                                     # sample_time, lower, upper
+    [[family]]                      # one controller for all members (robust tuning)
+    name = "gain +-40 %"
+    expr = "k/(s+1)^3"              # with named parameters, and one of:
+    parameters = {k = [0.6, 1.4]}   #   ranges [low, high] (or [low, high, num]) on a grid
+    points = 3                      #   of this many points per parameter (default 3),
+                                    #   samples = {k = [0.6, 1.0, 1.4]} member by member,
+                                    # or members = ["1/(s+1)^3", "1.4/(s+1)^3"] without expr
+    aggregate = "max"               # or "mean", with optional weights = [...]
+    structure = "PID"               # and any case option, as for a plant
 
-Cases are every plant x structure x Ts x PO, numbered by ``case`` in that order; a plant's own
+Cases are every plant x structure x Ts x PO, then every family x structure x Ts x PO (each a
+robust problem whose row holds the shared gains, the aggregate objective and the worst
+member's settling time, overshoot and Ms), numbered by ``case`` in that order; a plant's own
 case options win over those of ``[options]``, and the command line's search flags over
 ``[options]``. A misspelt key anywhere (``chunksize = 4``, say) is a one-line error that names
 the valid keys, and every value is validated as :func:`sostiae_jax.tune` validates it. Results
@@ -39,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from .batching import Problem
 from .case import CASE_OPTIONS, Case, TuneOptions, make_case, split_options
 
 if sys.version_info >= (3, 11):
@@ -46,9 +58,9 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["load_sweep", "Sweep", "OPTION_KEYS", "PLANT_KEYS"]
+__all__ = ["load_sweep", "Sweep", "OPTION_KEYS", "PLANT_KEYS", "FAMILY_KEYS"]
 
-_TOP_KEYS = ("output", "grid", "options", "plant")
+_TOP_KEYS = ("output", "grid", "options", "plant", "family")
 #: Case options that ``[options]`` may set for every plant (``delay`` and ``tf`` belong to a
 #: plant, ``name`` and ``target`` to a case).
 _SHARED_CASE_OPTIONS = tuple(k for k in CASE_OPTIONS if k not in ("name", "target", "delay", "tf"))
@@ -62,6 +74,21 @@ OPTION_KEYS = (
 PLANT_KEYS = ("name", "num", "den", "expr", "structure", "structures") + tuple(
     k for k in CASE_OPTIONS if k not in ("name", "target")
 )
+
+
+#: Keys of a ``[[family]]`` table.
+FAMILY_KEYS = (
+    "name",
+    "expr",
+    "parameters",
+    "points",
+    "samples",
+    "members",
+    "aggregate",
+    "weights",
+    "structure",
+    "structures",
+) + tuple(k for k in CASE_OPTIONS if k not in ("name", "target", "delay"))
 
 
 def _check_keys(table: Any, valid: tuple[str, ...], where: str) -> dict[str, Any]:
@@ -104,14 +131,44 @@ def _axis(value: Any, name: str) -> list[float]:
 
 @dataclass(frozen=True)
 class Sweep:
-    """A loaded sweep: ``cases`` (every plant x structure x Ts x PO, in that order),
-    ``descriptions`` (per case its ``case`` number, ``name``, ``structure``, ``ts``, ``po``),
-    the search ``options`` and the ``output`` path of the config (``None`` if it has none)."""
+    """A loaded sweep: ``problems`` (every plant x structure x Ts x PO, then every family x
+    structure x Ts x PO), ``descriptions`` (per problem its ``case`` number, ``name``,
+    ``structure``, ``ts``, ``po``, and ``members`` and ``aggregate`` for a family), the search
+    ``options`` and the ``output`` path of the config (``None`` if it has none)."""
 
-    cases: list[Case]
+    problems: list[Problem]
     descriptions: list[dict[str, Any]]
     options: TuneOptions
     output: str | None
+
+    @property
+    def cases(self) -> list[Case]:
+        """The plain cases (one-member problems) of the sweep."""
+        return [p.lead for p in self.problems if len(p.members) == 1]
+
+
+def _family(entry: dict[str, Any], where: str) -> list[Any]:
+    from .robust import plant_family
+
+    if "members" in entry:
+        if any(k in entry for k in ("expr", "parameters", "samples")):
+            raise ValueError(f"{where}: give members, or expr with parameters or samples")
+        members = entry["members"]
+        if not isinstance(members, list) or not all(isinstance(m, str) for m in members):
+            raise ValueError(f'{where}: members must be a list of expressions, e.g. ["1/(s+1)"]')
+        return members
+    if not isinstance(entry.get("expr"), str):
+        raise ValueError(f'{where}: give expr = "k/(s+1)^3" with parameters, or members')
+    points = entry.get("points", 3)
+    if "samples" in entry:
+        if "parameters" in entry:
+            raise ValueError(f"{where}: give parameters or samples, not both")
+        samples = _check_keys(entry["samples"], tuple(entry["samples"]), f"{where}.samples")
+        return plant_family(entry["expr"], samples=samples)
+    parameters = entry.get("parameters")
+    if not isinstance(parameters, dict) or not parameters:
+        raise ValueError(f"{where}: give parameters = {{k = [0.8, 1.25]}} (or samples)")
+    return plant_family(entry["expr"], points=points, **parameters)
 
 
 def _plant(entry: dict[str, Any], where: str) -> Any:
@@ -153,13 +210,14 @@ def load_sweep(path: str, overrides: dict[str, Any] | None = None) -> Sweep:
         raise ValueError("config: a [grid] table with ts and po is required")
     _check_keys(grid, ("ts", "po"), "grid")
     ts_axis, po_axis = _axis(grid["ts"], "ts"), _axis(grid["po"], "po")
-    plants = config.get("plant")
-    if not isinstance(plants, list) or not plants:
-        raise ValueError("config: give at least one [[plant]] table")
+    plants = config.get("plant", [])
+    families = config.get("family", [])
+    if not isinstance(plants, list) or not isinstance(families, list) or not (plants or families):
+        raise ValueError("config: give at least one [[plant]] or [[family]] table")
     raw = dict(_check_keys(config.get("options", {}), OPTION_KEYS, "[options]"))
     shared = {k: raw.pop(k) for k in list(raw) if k in _SHARED_CASE_OPTIONS}
     options = split_options({**raw, **(overrides or {})}, where="option")
-    cases: list[Case] = []
+    problems: list[Problem] = []
     descriptions: list[dict[str, Any]] = []
     for number, entry in enumerate(plants, start=1):
         where = f"plant {number}"
@@ -178,7 +236,7 @@ def load_sweep(path: str, overrides: dict[str, Any] | None = None) -> Sweep:
                         case = make_case(plant, ts, po, structure, name=name, **settings)
                     except ValueError as error:
                         raise ValueError(f"{where} ({name}): {error}") from None
-                    cases.append(case)
+                    problems.append(Problem((case,)))
                     descriptions.append(
                         {
                             "case": len(descriptions),
@@ -188,7 +246,48 @@ def load_sweep(path: str, overrides: dict[str, Any] | None = None) -> Sweep:
                             "po": po,
                         }
                     )
+    for number, entry in enumerate(families, start=1):
+        where = f"family {number}"
+        _check_keys(entry, FAMILY_KEYS, where)
+        name = str(entry.get("name", f"family{number}"))
+        try:
+            members = _family(entry, where)
+            aggregate = str(entry.get("aggregate", "max")).lower()
+            from .robust import AGGREGATES, _members, _weights
+
+            if aggregate not in AGGREGATES:
+                raise ValueError(f"aggregate={aggregate!r}: choose one of {', '.join(AGGREGATES)}")
+            members = _members(members)
+            member_weights = _weights(entry.get("weights"), len(members), aggregate)
+        except ValueError as error:
+            raise ValueError(f"{where} ({name}): {error}") from None
+        settings = {
+            **shared,
+            **{k: v for k, v in entry.items() if k in CASE_OPTIONS and k != "name"},
+        }
+        for structure in _structures(entry, where):
+            for ts in ts_axis:
+                for po in po_axis:
+                    try:
+                        cases = tuple(
+                            make_case(m, ts, po, structure, name=f"{name}: {i}", **settings)
+                            for i, m in enumerate(members)
+                        )
+                    except ValueError as error:
+                        raise ValueError(f"{where} ({name}): {error}") from None
+                    problems.append(Problem(cases, aggregate, member_weights))
+                    descriptions.append(
+                        {
+                            "case": len(descriptions),
+                            "name": name,
+                            "structure": cases[0].structure,
+                            "ts": ts,
+                            "po": po,
+                            "members": len(cases),
+                            "aggregate": aggregate,
+                        }
+                    )
     output = config.get("output")
     if output is not None and (not isinstance(output, str) or not output.strip()):
         raise ValueError('config: output must be a file name, e.g. output = "sweep.csv"')
-    return Sweep(cases, descriptions, options, output)
+    return Sweep(problems, descriptions, options, output)

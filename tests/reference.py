@@ -227,14 +227,16 @@ def independent_figures_of(result):
 
 
 def search_objective(case):
-    """The search's objective of one case on its reporting grid, as a function of absolute
-    gains ``(k, 3) -> (k,)`` (evaluated by the package's simulator, in batches of 64: the
-    same objective the search minimises, for an independent optimiser to minimise)."""
+    """The search's objective of one case (or a robust ``Problem``: its aggregate) on the
+    reporting grid, as a function of absolute gains ``(k, 3) -> (k,)`` (evaluated by the
+    package's simulator, in batches of 64: the same objective the search minimises, for an
+    independent optimiser to minimise)."""
     from sostiae_jax import TuneOptions
     from sostiae_jax.batching import Problem, make_chunk, prepare
     from sostiae_jax.search import objective_values
 
-    item = prepare(Problem((case,)), TuneOptions())
+    problem = case if isinstance(case, Problem) else Problem((case,))
+    item = prepare(problem, TuneOptions())
     chunk = make_chunk([item], 1)
 
     def evaluate(gains):

@@ -7,6 +7,7 @@ import math
 import pytest
 
 from sostiae_jax.cli import main
+from sostiae_jax.experiments import EXPERIMENTS
 from sostiae_jax.reproduce import run
 
 
@@ -18,7 +19,7 @@ def quick(tmp_path_factory):
 
 def test_every_experiment_writes_its_files(quick):
     out, summaries = quick
-    assert set(summaries) == {"table1", "astrom", "design_grid", "plant_family", "user_target"}
+    assert set(summaries) == set(EXPERIMENTS)
     for summary in summaries.values():
         for path in summary["files"]:
             assert (out / path.split("/")[-1]).stat().st_size > 0
@@ -94,3 +95,38 @@ def test_an_experiment_runs_alone(tmp_path, capsys):
     experiment("user_target", ["--out", str(tmp_path), "--quick"])
     assert "User target:" in capsys.readouterr().out
     assert (tmp_path / "user_target.png").stat().st_size > 0
+
+
+def test_load_tradeoff(quick):
+    _, summaries = quick
+    rows = summaries["load_tradeoff"]["rows"]  # w = 0, 1, 10
+    assert [r["load_weight"] for r in rows] == [0.0, 1.0, 10.0]
+    # a load weight buys load rejection with tracking; the first design is the paper's
+    assert rows[0]["kp"] == pytest.approx(2.8653, rel=0.01)
+    assert (
+        rows[1]["load_iae"] < rows[0]["load_iae"]
+        and rows[1]["tracking_iae"] > rows[0]["tracking_iae"]
+    )
+    assert all(r["ms"] <= 2.0 * 1.01 for r in rows)
+    # the load IAE of a loop with integral action is at least 1/Ki (DESIGN-NOTES)
+    assert all(r["load_iae"] >= 1.0 / r["ki"] * (1 - 1e-6) for r in rows)
+
+
+def test_sampling(quick):
+    _, summaries = quick
+    rows = {(r["plant"], r["h_over_ts"]): r for r in summaries["sampling"]["rows"]}
+    assert rows[("1/(s+1)^3", 0.0)]["vs_continuous"] == 1.0
+    assert (
+        rows[("1/(s+1)^3", 0.2)]["vs_continuous"] > rows[("1/(s+1)^3", 0.04)]["vs_continuous"] > 1.0
+    )
+    assert all(r["stable"] for r in rows.values())
+
+
+def test_robust(quick):
+    _, summaries = quick
+    rows = summaries["robust"]["rows"]
+    for family in {r["family"] for r in rows}:
+        robust, nominal = (r for r in rows if r["family"] == family)
+        assert robust["all_stable"]
+        assert robust["worst_objective"] <= nominal["worst_objective"] * (1 + 1e-9)
+    assert len(summaries["robust"]["fopdt"]) == 4  # two L/T ratios x (robust, SIMC)

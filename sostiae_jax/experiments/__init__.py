@@ -2,11 +2,22 @@
 
 ``table1`` (the paper's Table 1 and Figures 1-3), ``astrom`` (PI on 1/(s+1)^3 against
 Astrom's benchmark), ``design_grid`` (Ts x PO heatmaps), ``plant_family`` (a test batch in the
-style of Astrom and Hagglund 2004, against SIMC) and ``user_target`` (a target given as samples).
+style of Astrom and Hagglund 2004, against SIMC), ``user_target`` (a target given as samples),
+``load_tradeoff`` (servo against regulator with a load weight), ``sampling`` (a sampled PID as
+the sample time grows) and ``robust`` (one controller for a plant family).
 Each writes CSV and PNG files to its output folder and returns a summary dict.
 """
 
-EXPERIMENTS = ("table1", "astrom", "design_grid", "plant_family", "user_target")
+EXPERIMENTS = (
+    "table1",
+    "astrom",
+    "design_grid",
+    "plant_family",
+    "user_target",
+    "load_tradeoff",
+    "sampling",
+    "robust",
+)
 
 
 def main(name: str, argv: list[str] | None = None) -> None:
