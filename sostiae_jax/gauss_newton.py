@@ -9,12 +9,12 @@ minimiser of the linearised problem (for L1 rows this is IRLS, for L2 rows Gauss
 
 A *problem* may have several member lanes (robust tuning, :mod:`sostiae_jax.robust`): one set of
 gains, every member's loop. ``aggregate = mean`` minimises ``sum_m w_m f_m`` (the members' models
-add up); ``aggregate = max`` minimises ``max_m f_m``, which is nonsmooth where members tie.
-Each reweighting majorises every member's linearised objective by its IRLS quadratic ``q_m`` (``q_m >= phi_m``,
-equal at the current step) and minimises ``max_m q_m`` (so the model's maximum never rises):
-Newton steps with a backtracking line search on the smooth maximum ``tau log sum_m
-exp(q_m/tau)``, whose curvature has the cross-member term ``(sum lambda g g' - g_bar g_bar') /
-tau`` that makes ties solvable, with ``tau`` shrinking from 1e-2 to 1e-4 of the objective.
+add up); ``aggregate = max`` minimises ``max_m f_m``, which is nonsmooth where members tie. Each
+reweighting majorises every member's linearised objective by its IRLS quadratic ``q_m`` (``q_m >=
+phi_m``, equal at the current step) and minimises ``max_m q_m`` (so the model's maximum never
+rises): Newton steps with a backtracking line search on the smooth maximum ``tau log sum_m
+exp(q_m/tau)``, whose curvature has the cross-member term ``(sum lambda g g' - g_bar g_bar') / tau``
+that makes ties solvable, with ``tau`` shrinking from 1e-2 to 1e-4 of the objective.
 
 :func:`projected_gauss_newton` iterates with backtracking, per problem, and never lets the
 objective rise. On the paper's plants it reaches the optimum in about 30 iterations where
