@@ -70,7 +70,8 @@ class _Figures:
     exact-delay stability decision, step figures)."""
 
     def __init__(self, members: list[Member], gains: np.ndarray, stable: np.ndarray, runs):
-        from .frequency import margins_of_cases, nyquist_of_cases
+        from .margins import margins_of_cases
+        from .nyquist import nyquist_of_cases
         from .stepinfo import step_info
 
         cases = [m.case for m in members]
@@ -92,7 +93,7 @@ class _Figures:
         self.step = step_info(t, runs[0].T, finals, count=counts)
 
     def margin(self, lane: int):
-        from .frequency import Margins
+        from .margins import Margins
 
         return Margins(*(float(np.asarray(v)[lane]) for v in self.margins))
 

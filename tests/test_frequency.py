@@ -14,7 +14,7 @@ import pytest
 import scipy.linalg
 import scipy.optimize
 
-from sostiae_jax import frequency
+from sostiae_jax import frequency, margins, nyquist
 from sostiae_jax.controller import structure_flags
 from sostiae_jax.plant import as_plant
 
@@ -129,7 +129,7 @@ def test_margins_of_a_delay_loop_match_the_analytic_values():
     # C = 0.5 + 0.5/s on e^{-s}/(s+1): L = 0.5 e^{-s}/s, so w_gc = 0.5, PM = 90 deg - 0.5 rad,
     # the phase is -180 deg at w = pi/2 where |L| = 1/pi, and the delay margin is PM / w_gc.
     loop = _loop([("exp(-s)/(s+1)", "PI", (0.5, 0.5, 0.0), 0.0, 0.0)])
-    m = frequency.margins(loop, 6.0)
+    m = margins.margins(loop, 6.0)
     assert m.gain_crossover[0] == pytest.approx(0.5, rel=1e-12)
     assert m.phase_margin[0] == pytest.approx(90.0 - math.degrees(0.5), abs=1e-10)
     assert m.phase_crossover[0] == pytest.approx(math.pi / 2, rel=1e-12)
@@ -151,7 +151,7 @@ def test_margins_of_a_delay_loop_match_the_analytic_values():
 @pytest.mark.parametrize("index", range(len(CONTINUOUS)))
 def test_continuous_margins_match_python_control(index):
     case = CONTINUOUS[index]
-    m = frequency.margins(_loop([case]), TS)
+    m = margins.margins(_loop([case]), TS)
     _check_against_control(case, m, 0)
     loop_tf, _ = _reference_loop(case)
 
@@ -170,13 +170,13 @@ def test_the_sharp_ms_peak_needs_the_refinement():
     on_grid = np.max(np.abs(frequency.sensitivity(loop, frequency.frequency_grid(TS))))
     assert abs(on_grid * sm - 1.0) > 1e-2  # the lattice alone misses the peak by > 1 %
     for points in (25, 100, 400):
-        m = frequency.margins(loop, TS, points_per_decade=points)
+        m = margins.margins(loop, TS, points_per_decade=points)
         assert m.ms[0] == pytest.approx(1.0 / sm, rel=1e-10)
 
 
 def test_margins_do_not_depend_on_the_two_dof_weights():
-    one = frequency.margins(_loop(CONTINUOUS + SAMPLED), TS)
-    two = frequency.margins(_loop(CONTINUOUS + SAMPLED, b=0.4, c=0.0), TS)
+    one = margins.margins(_loop(CONTINUOUS + SAMPLED), TS)
+    two = margins.margins(_loop(CONTINUOUS + SAMPLED, b=0.4, c=0.0), TS)
     for name in one._fields:
         np.testing.assert_array_equal(getattr(one, name), getattr(two, name), err_msg=name)
 
@@ -214,7 +214,7 @@ def _zoh_reference(case):
 def test_sampled_margins_match_an_independent_zoh_and_python_control(index):
     case = SAMPLED[index]
     h = case[4]
-    m = frequency.margins(_loop([case]), TS)
+    m = margins.margins(_loop([case]), TS)
     value = _zoh_reference(case)
     # brentq on the independent ZOH loop, started at the refined crossings
     w_gc = scipy.optimize.brentq(
@@ -287,7 +287,7 @@ def test_continuous_responses_match_numpy():
 def test_a_negative_static_gain_is_a_phase_crossover_at_zero():
     # P control of -1/(s+1)^2: L(0) = -0.5 lies on the negative real axis (control counts it)
     case = ("-1/(s+1)^2", "PI", (0.5, 0.0, 0.0), 0.0, 0.0)
-    m = frequency.margins(_loop([case]), TS)
+    m = margins.margins(_loop([case]), TS)
     gm, _, _, wpc, _, _ = control.stability_margins(_reference_loop(case)[0])
     assert (m.gain_margin[0], m.phase_crossover[0]) == pytest.approx((gm, wpc))
     assert m.gain_margin[0] == pytest.approx(2.0) and m.gain_crossover[0] == math.inf
@@ -305,7 +305,7 @@ NYQUIST = [
 
 def test_nyquist_decides_stability_on_the_exact_delay_in_one_call():
     cases = [(text, "PI", (kp, ki, 0.0), 0.0, 0.0) for text, kp, ki, _ in NYQUIST]
-    result = frequency.nyquist_stable(_loop(cases), 5.0)
+    result = nyquist.nyquist_stable(_loop(cases), 5.0)
     assert result.conclusive.all()
     assert result.stable.tolist() == [case[3] for case in NYQUIST]
     assert result.open_loop_poles.tolist() == [0, 0, 0, 0, 1, 1]
@@ -318,7 +318,7 @@ def test_nyquist_counts_match_the_closed_loop_poles_without_delay():
         ("1/((s-1)*(s+2))", "PIDF", (4.0, 1.0, 0.5), 0.05, 0.0),
         ("(s+2)/(s+1)", "PI", (1.0, 1.0, 0.0), 0.0, 0.0),  # biproper
     ] + CONTINUOUS
-    result = frequency.nyquist_stable(_loop(cases), TS)
+    result = nyquist.nyquist_stable(_loop(cases), TS)
     assert result.conclusive.all()
     for k, case in enumerate(cases):
         loop_tf, _ = _reference_loop(case)
@@ -333,7 +333,7 @@ def test_nyquist_is_inconclusive_where_documented():
         ("(s+2)/(s+1)", "PID", (1.0, 1.0, 0.5), 0.0, 0.0),  # improper
         ("1/(s+1)^3", "PI", (8.0, 0.0, 0.0), 0.0, 0.0),  # a closed-loop pair on the axis
     ]
-    result = frequency.nyquist_stable(_loop(cases), TS)
+    result = nyquist.nyquist_stable(_loop(cases), TS)
     assert not result.conclusive.any() and not result.stable.any()
     assert result.unstable_poles.tolist() == [-1] * len(cases)
 
@@ -344,18 +344,18 @@ def test_a_mixed_batch_gives_what_each_case_gives_alone():
         ("exp(-0.3*s)/(s+1)", "PID", (0.6, 0.4, 0.9), 0.0, 0.0),  # biproper with a delay
         ("exp(-5*s)/(s+1)^2", "PIDF", (0.3, 0.08, 0.5), 0.1, 0.0),
     ]
-    nyquist = [(text, "PI", (kp, ki, 0.0), 0.0, 0.0) for text, kp, ki, _ in NYQUIST]
-    cases = CONTINUOUS + SAMPLED + delayed + nyquist
+    nyquist_cases = [(text, "PI", (kp, ki, 0.0), 0.0, 0.0) for text, kp, ki, _ in NYQUIST]
+    cases = CONTINUOUS + SAMPLED + delayed + nyquist_cases
     ts = np.linspace(2.0, 6.0, len(cases))
-    together = frequency.margins(_loop(cases), ts)
-    stable_together = frequency.nyquist_stable(_loop(cases), ts)
+    together = margins.margins(_loop(cases), ts)
+    stable_together = nyquist.nyquist_stable(_loop(cases), ts)
     for k, case in enumerate(cases):
-        alone = frequency.margins(_loop([case]), ts[k])
+        alone = margins.margins(_loop([case]), ts[k])
         for name in together._fields:
             np.testing.assert_allclose(
                 getattr(together, name)[k], getattr(alone, name)[0], rtol=1e-12, err_msg=name
             )
-        stable_alone = frequency.nyquist_stable(_loop([case]), ts[k])
+        stable_alone = nyquist.nyquist_stable(_loop([case]), ts[k])
         for name in stable_together._fields:
             assert getattr(stable_together, name)[k] == getattr(stable_alone, name)[0], name
 
@@ -363,7 +363,7 @@ def test_a_mixed_batch_gives_what_each_case_gives_alone():
 def test_a_biproper_delay_loop_has_its_peaks_at_infinity():
     # |L| -> r = 0.9 as w -> inf while e^{-0.3 s} turns: |S| peaks once per turn, growing
     # towards 1/(1 - r), and |T| towards r/(1 - r)
-    m = frequency.margins(_loop([("exp(-0.3*s)/(s+1)", "PID", (0.6, 0.4, 0.9), 0.0, 0.0)]), TS)
+    m = margins.margins(_loop([("exp(-0.3*s)/(s+1)", "PID", (0.6, 0.4, 0.9), 0.0, 0.0)]), TS)
     assert m.ms[0] == pytest.approx(1 / (1 - 0.9), rel=1e-12) and m.ms_frequency[0] == math.inf
     assert m.mt[0] == pytest.approx(0.9 / (1 - 0.9), rel=1e-12) and m.mt_frequency[0] == math.inf
 
@@ -372,7 +372,7 @@ def test_peaks_where_the_delay_turns_faster_than_the_lattice():
     # a resonance at 8 rad/s behind 10 s of dead time: the delay turns by 1.8 rad per lattice
     # step there, and |S|, |T| peak where L e^{-j w 10} passes -|L|
     case = ("exp(-10*s)*64/(s^2+1.6*s+64)", "PI", (0.13, 0.01, 0.0), 0.0, 0.0)
-    m = frequency.margins(_loop([case]), TS)
+    m = margins.margins(_loop([case]), TS)
     loop_tf, delay = _reference_loop(case)
 
     def value(w):
@@ -423,15 +423,15 @@ def test_case_conveniences_give_the_batched_figures():
         case("exp(-0.1*s)*(s+2)/(s+1)", "PI", 0.0, None),
     ]
     gains = np.array([[0.5, 0.5, 0.0], [1.0, 0.5, 0.5], [1.0, 1.0, 0.0]])
-    together = frequency.margins_of_cases(cases, gains)
-    expected = frequency.margins(
+    together = margins.margins_of_cases(cases, gains)
+    expected = margins.margins(
         _loop([("exp(-s)/(s+1)", "PI", (0.5, 0.5, 0.0), 0.0, 0.0), SAMPLED[1]]), TS
     )
     for name in together._fields:
         np.testing.assert_array_equal(getattr(together, name)[:2], getattr(expected, name))
-    one = frequency.case_margins(cases[0], gains[0])
+    one = margins.case_margins(cases[0], gains[0])
     assert isinstance(one.ms, float) and one.gain_margin == pytest.approx(math.pi, rel=1e-12)
-    decisions = [frequency.case_nyquist_stable(c, g) for c, g in zip(cases, gains, strict=True)]
+    decisions = [nyquist.case_nyquist_stable(c, g) for c, g in zip(cases, gains, strict=True)]
     assert decisions == [True, None, None]  # stable; sampled; neutral (biproper with a delay)
 
 
@@ -444,8 +444,8 @@ def test_zero_and_non_finite_gains_give_inf_never_nan():
     ]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        m = frequency.margins(_loop(cases), TS)
-        result = frequency.nyquist_stable(_loop(cases), TS)
+        m = margins.margins(_loop(cases), TS)
+        result = nyquist.nyquist_stable(_loop(cases), TS)
     # no control at all: no crossing, |S| = 1 and |T| = 0 everywhere
     assert (m.gain_margin[0], m.phase_margin[0], m.ms[0], m.mt[0]) == (math.inf, math.inf, 1, 0)
     for name in m._fields:
