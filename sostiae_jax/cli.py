@@ -359,7 +359,7 @@ def _family_from_flags(args: argparse.Namespace) -> list[Any]:
 
 
 def _command_tune_robust(args: argparse.Namespace) -> int:
-    from .robust import tune_robust
+    from .robust import tune_robust_batch
     from .table import parse_coefficients
 
     members = _family_from_flags(args)
@@ -367,8 +367,8 @@ def _command_tune_robust(args: argparse.Namespace) -> int:
     structure = values.pop("structure", "PID")
     weights = None if args.weights is None else parse_coefficients(args.weights, "weights")
     search = _values(args, _SEARCH_FLAGS)
-    result = tune_robust(
-        members,
+    result = tune_robust_batch(
+        [members],
         args.ts,
         args.po,
         structure,
@@ -377,7 +377,7 @@ def _command_tune_robust(args: argparse.Namespace) -> int:
         progress=_progress(args),
         **values,
         **search,
-    )
+    )[0]
     record = result.to_dict()
     if args.json:
         print(json.dumps(record))

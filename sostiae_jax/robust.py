@@ -115,9 +115,9 @@ def plant_family(
         rows = list(itertools.product(*axes))
     members = []
     for row in rows:
-        values = dict(zip(names, (float(v) for v in row), strict=True))
-        num, den, dead_time = parsed.evaluate(values)
-        label = ", ".join(f"{k}={v:g}" for k, v in values.items())
+        point = dict(zip(names, (float(v) for v in row), strict=True))
+        num, den, dead_time = parsed.evaluate(point)
+        label = ", ".join(f"{k}={v:g}" for k, v in point.items())
         extra = 0.0 if delay is None else float(delay)
         members.append(as_plant((num, den), delay=float(dead_time) + extra, name=label))
     return members
