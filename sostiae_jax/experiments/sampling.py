@@ -28,7 +28,7 @@ def run(out_dir: str = "results", quick: bool = False) -> dict[str, Any]:
     os.makedirs(out_dir, exist_ok=True)
     ratios = (0.0, 0.04, 0.2) if quick else RATIOS
     options = split_options(search_options(quick))
-    rows = []
+    rows: list[dict[str, Any]] = []
     for ratio in ratios:
         h = ratio * TS or None
         cases = [
@@ -51,9 +51,9 @@ def run(out_dir: str = "results", quick: bool = False) -> dict[str, Any]:
                     "status": r.status.label,
                 }
             )
-    continuous = {r["plant"]: float(r["objective"]) for r in rows if r["h_over_ts"] == 0.0}
+    continuous = {r["plant"]: r["objective"] for r in rows if r["h_over_ts"] == 0.0}
     for row in rows:
-        row["vs_continuous"] = float(row["objective"]) / continuous[str(row["plant"])]
+        row["vs_continuous"] = row["objective"] / continuous[row["plant"]]
     files = [write_csv(os.path.join(out_dir, "sampling.csv"), rows)]
     files.append(_figure(rows, os.path.join(out_dir, "sampling.png")))
     keys = ["plant", "h_over_ts", "kp", "ki", "kd", "objective", "vs_continuous", "overshoot"]
