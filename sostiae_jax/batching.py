@@ -28,7 +28,7 @@ import numpy as np
 from .case import Case, TuneOptions, gain_scale
 from .controller import structure_flags
 from .gauss_newton import Members
-from .grid import Grid, reporting_grid, resolving_step, search_grid
+from .grid import LIGHT_DAMPING, Grid, reporting_grid, resolving_step, search_grid
 from .loop import PlantArrays
 from .objective import GridArrays, KernelSpec, model_samples, model_weights
 from .plant import Plant, _realise
@@ -123,12 +123,22 @@ class Prepared:
 
     @property
     def hard(self) -> bool:
-        """Whether a member's plant has a right-half-plane pole or zero: such objectives have
-        narrow basins, which the search explores further (:mod:`sostiae_jax.search`)."""
-        return any(
-            np.any(m.case.plant.poles().real > 0.0) or np.any(m.case.plant.zeros().real > 0.0)
-            for m in self.members
-        )
+        """Whether the problem's objective is known to have narrow or run-away basins, which
+        the search explores further (:mod:`sostiae_jax.search`): a member plant with a
+        right-half-plane pole or zero or a lightly damped pole pair, or a 2-DOF controller
+        (with ``b < 1`` or ``c < 1`` the optimum can run off to the gain cap)."""
+        for member in self.members:
+            case = member.case
+            poles, zeros = case.plant.poles(), case.plant.zeros()
+            if np.any(poles.real > 0.0) or np.any(zeros.real > 0.0):
+                return True
+            magnitude = np.abs(poles)
+            damped = (np.abs(poles.imag) > 0) & (-poles.real < LIGHT_DAMPING * magnitude)
+            if np.any(damped):
+                return True
+            if case.setpoint_weight < 1.0 or case.derivative_weight < 1.0:
+                return True
+        return False
 
 
 def _pade_stand_in(plant: Plant):

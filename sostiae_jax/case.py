@@ -56,8 +56,9 @@ class TuneOptions:
       search_steps: steps of the search grid over the horizon (finer where the plant needs it,
         see :mod:`sostiae_jax.grid`).
       polish_iterations: most Gauss-Newton iterations on the reporting grid (0 disables).
-      hops: rounds of basin hopping for plants with a right-half-plane pole or zero (0
-        disables; see :mod:`sostiae_jax.search`).
+      hops: rounds of basin hopping for problems with narrow or run-away basins (plants with
+        right-half-plane dynamics or a lightly damped pair, 2-DOF controllers; 0 disables; see
+        :mod:`sostiae_jax.search`).
       seed: seed of the random starts; the same seed gives the same results.
       chunk_size: cases per compiled batch (bounds memory).
       method: ``"gauss-newton"`` (default, for the built-in criteria) or ``"optax"``
@@ -102,6 +103,9 @@ class TuneOptions:
                     f"objective={self.objective!r}: pass a function fn(t, y, u, y_target) "
                     "returning a scalar"
                 )
+            from .gradient_search import validate_objective
+
+            validate_objective(self.objective)  # traceable, one real scalar (jax.eval_shape)
             object.__setattr__(self, "method", "optax")
         if self.optimizer is not None:
             if not _is_gradient_transformation(self.optimizer):

@@ -37,6 +37,16 @@ def test_stress_family_reaches_the_scipy_optimum(stress, index):
     assert ours <= 1.02 * reference, f"{ours:.5f} vs SciPy {reference:.5f}"
 
 
+def test_two_dof_pid_reaches_the_gain_cap_it_runs_off_to():
+    # with b < 1 and c = 0 the optimum runs off to large gains (DESIGN-NOTES): the search must
+    # follow it to the cap and say so, not stop 5 % short in a basin that looks "successful"
+    case = sj.make_case("1/(s+1)^3", 2.5, 1.0, "PID", setpoint_weight=0.5, derivative_weight=0.0)
+    result = sj.tune_cases([case])[0]
+    reference, _ = scipy_minimum(case)
+    assert result.objective <= 1.02 * reference
+    assert result.status == sj.Status.GAIN_AT_UPPER_BOUND
+
+
 def test_more_starts_do_not_make_it_worse(stress):
     cases, results = stress
     case = cases[0]  # the resonant pair: more starts used to lose the optimum

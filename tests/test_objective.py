@@ -1,0 +1,198 @@
+"""sostiae_jax.objective: the search's objective (``tests/reference.py``'s ``search_objective``,
+the package's simulator on the reporting grid) against independent computations, block by
+block: each criterion (IAE, ISE, ITAE of target - y), the load block, the u, Ms/Mt and noise
+penalties (zero when a limit is met), for continuous loops, a dead time and a sampled
+controller. That the tuner reaches this objective's minimum is in tests/test_api.py."""
+
+import math
+
+import control
+import numpy as np
+import pytest
+from reference import closed_loops, sampled_response, search_objective
+
+import sostiae_jax as sj
+from sostiae_jax.batching import PENALTY, PENALTY_POINTS
+
+TS, PO = 2.5, 1.0
+CRITERIA = ("iae", "ise", "itae")
+
+
+def eq3_target(t, ts=TS, po=PO):
+    zeta = 1.0 if po == 0 else -math.log(po / 100) / math.sqrt(math.pi**2 + math.log(po / 100) ** 2)
+    wn = 4.0 / (zeta * ts)
+    _, y = control.step_response(control.tf([wn**2], [1.0, 2 * zeta * wn, wn**2]), t)
+    return y
+
+
+def criterion(name, t, error):
+    integrand = {"iae": np.abs(error), "ise": error**2, "itae": t * np.abs(error)}[name]
+    return float(np.trapezoid(integrand, t))
+
+
+def python_control_runs(case, gains, t):
+    """``(y, u or None, y_load)`` of a continuous case without dead time, by python-control."""
+    plant = case.plant
+    loops = closed_loops(
+        plant.num,
+        plant.den,
+        gains,
+        case.structure,
+        case.tf,
+        case.setpoint_weight,
+        case.derivative_weight,
+    )
+    to_y, to_u, load_to_y = loops
+    proper = len(to_u.num[0][0]) <= len(to_u.den[0][0])  # not with the ideal derivative's kick
+    u = control.step_response(to_u, t)[1] if proper else None
+    return control.step_response(to_y, t)[1], u, control.step_response(load_to_y, t)[1]
+
+
+def search_value(case, gains):
+    evaluate, _, _ = search_objective(case)
+    return float(evaluate(np.atleast_2d(gains))[0])
+
+
+# --- the objective, block by block -----------------------------------------------------------
+
+PLANTS = [
+    ("1/(s+1)^3", "PID", None, (2.87, 1.17, 2.62)),
+    ("1/(s^2+0.2*s+1)", "PIDF", 0.05, (0.5, 0.6, 0.4)),
+    ("(s+0.5)/(s+1)", "PIDF", 0.1, (0.6, 1.5, 0.05)),
+]
+
+
+@pytest.mark.parametrize("plant, structure, tf, gains", PLANTS, ids=[p[0] for p in PLANTS])
+def test_search_objective_is_each_criterion_of_python_controls_response(
+    plant, structure, tf, gains
+):
+    for name in CRITERIA:
+        case = sj.make_case(plant, TS, PO, structure, tf=tf, criterion=name)
+        t = np.arange(1251) * 0.01  # the reporting grid of a 12.5 s horizon
+        y, _, _ = python_control_runs(case, gains, t)
+        want = criterion(name, t, eq3_target(t) - y)
+        assert search_value(case, gains) == pytest.approx(want, rel=1e-9), name
+
+
+def test_search_objective_with_a_dead_time_is_the_rk4_delay_lines():
+    from reference import rk4_delay_response
+
+    gains = (1.0, 0.4, 0.5)
+    t_fine, y_fine = rk4_delay_response([1], [1, 2, 1], 0.5, *gains, 12.5 + 1e-9)
+    t = np.arange(1251) * 0.01
+    y = np.interp(t, t_fine, y_fine)
+    for name in CRITERIA:
+        case = sj.make_case("exp(-0.5*s)/(s+1)^2", TS, PO, "PID", criterion=name)
+        want = criterion(name, t, eq3_target(t) - y)
+        assert search_value(case, gains) == pytest.approx(want, rel=2e-4), name
+
+
+@pytest.mark.parametrize("weight", [0.5, 4.0])
+def test_search_objective_adds_the_weighted_load_iae(weight):
+    gains = (2.87, 1.17, 2.62)
+    t = np.arange(1251) * 0.01
+    for name in ("iae", "itae"):
+        case = sj.make_case("1/(s+1)^3", TS, PO, "PID", criterion=name, load_weight=weight)
+        y, _, y_load = python_control_runs(case, gains, t)
+        want = criterion(name, t, eq3_target(t) - y) + weight * np.trapezoid(np.abs(y_load), t)
+        assert search_value(case, gains) == pytest.approx(want, rel=1e-9), name
+
+
+def test_search_objective_of_a_sampled_controller_is_the_c2d_loops():
+    h = TS / 20
+    gains = (2.0, 0.8, 1.5)
+    case = sj.make_case("1/(s+1)^3", TS, PO, "PID", sample_time=h, criterion="itae")
+    result = sj.evaluate(case.plant, *gains, ts=TS, po=PO, sample_time=h)
+    t = result.t
+    substeps = round(h / result.dt)
+    y, _ = sampled_response([1], [1, 3, 3, 1], 0, gains, "PID", 0.0, h, substeps, len(t) - 1)
+    want = criterion("itae", t, eq3_target(t) - y)
+    assert search_value(case, gains) == pytest.approx(want, rel=1e-7)
+
+
+# a PIDF whose Ms (2.95), Mt (2.65), peak u (25 at t = 0+) and Kp + Kd/Tf (25) are all high
+LIMITED = ([1], [1, 3, 3, 1], (5.0, 3.0, 2.0), 0.1)
+LOOSE = {"ms_max": 1e6, "mt_max": 1e6, "u_max": 1e6, "noise_max": 1e6}
+
+
+def _penalty(name, limit, t, u, omega):
+    """The documented penalty, computed independently: ``PENALTY * horizon`` times the squared
+    relative excess of |u| (trapezoid in time), the squared excess of |S| or |T| at the
+    penalty frequencies, or the squared relative excess of Kp + Kd/Tf."""
+    num, den, gains, tf = LIMITED
+    weight = PENALTY * t[-1]
+    if name == "u_max":
+        return weight * np.trapezoid(np.maximum(np.abs(u) / limit - 1, 0) ** 2, t)
+    if name == "noise_max":
+        return weight * max((gains[0] + gains[2] / tf) / limit - 1, 0) ** 2
+    s = 1j * omega
+    c = gains[0] + gains[1] / s + gains[2] * s / (tf * s + 1)
+    loop = c * np.polyval(num, s) / np.polyval(den, s)
+    value = 1 / (1 + loop) if name == "ms_max" else loop / (1 + loop)
+    return weight * np.sum(np.maximum(np.abs(value) - limit, 0) ** 2)
+
+
+@pytest.mark.parametrize(
+    "name, limit", [("ms_max", 2.5), ("mt_max", 2.0), ("u_max", 12.0), ("noise_max", 20.0)]
+)
+def test_each_limit_adds_its_penalty_and_nothing_when_met(name, limit):
+    num, den, gains, tf = LIMITED
+    t = np.arange(1251) * 0.01
+    omega = np.logspace(-2, 2, PENALTY_POINTS) / TS
+    case = sj.make_case((num, den), TS, PO, "PIDF", tf=tf, **{**LOOSE, name: limit})
+    y, u, _ = python_control_runs(case, gains, t)
+    free = criterion("iae", t, eq3_target(t) - y)
+    penalty = _penalty(name, limit, t, u, omega)
+    assert penalty > 10 * free  # the limit is exceeded: the penalty dominates
+    assert search_value(case, gains) == pytest.approx(free + penalty, rel=1e-8)
+    met = sj.make_case((num, den), TS, PO, "PIDF", tf=tf, **{**LOOSE, name: limit * 100})
+    assert search_value(met, gains) == pytest.approx(free, rel=1e-12)
+    result = sj.evaluate((num, den), *gains, ts=TS, po=PO, structure="PIDF", tf=tf)
+    assert result.objective == pytest.approx(free, rel=1e-9)  # the report leaves penalties out
+
+
+def test_a_point_that_is_not_finite_is_worst():
+    case = sj.make_case("1/(s+1)^3", TS, PO, "PID")
+    evaluate, _, _ = search_objective(case)  # maps a non-finite objective to 1e9
+    values = evaluate(np.array([[np.nan, 1.0, 1.0], [2.87, 1.17, 2.62]]))
+    assert values[0] == 1e9 and values[1] < 1.0
+
+
+# --- the linearisation the Gauss-Newton step uses -------------------------------------------
+
+
+@pytest.mark.parametrize("name", CRITERIA)
+def test_linearise_gives_the_objective_its_gradient_and_the_model_residuals(name):
+    import jax.numpy as jnp
+
+    from sostiae_jax.batching import Problem, make_chunk, prepare
+    from sostiae_jax.objective import linearise
+
+    case = sj.make_case("1/(s+1)^3", TS, PO, "PID", criterion=name)
+    item = prepare(Problem((case,)), sj.TuneOptions())
+    batch = make_chunk([item], 1).groups[0].report  # the polish step's program: one point
+    theta = np.array([2.5, 2.4, 0.8])  # normalised gains near the optimum
+    lin = linearise(batch.arrays, jnp.asarray(theta[None, None]), batch.spec)
+    t = np.arange(1251) * 0.01
+
+    def independent(theta):
+        y, _, _ = python_control_runs(case, theta * item.scale, t)
+        return criterion(name, t, eq3_target(t) - y)
+
+    assert float(lin.f[0, 0]) == pytest.approx(independent(theta), rel=1e-9)
+    step = 1e-4
+    central = [
+        (independent(theta + step * e) - independent(theta - step * e)) / (2 * step)
+        for e in np.eye(3)
+    ]
+    np.testing.assert_allclose(np.asarray(lin.g[0, 0]), central, rtol=2e-3)
+    # the model: the residuals e = target - y on every sample of this grid, weighted as the
+    # objective is (float32, as the Gauss-Newton model keeps them)
+    y, _, _ = python_control_runs(case, theta * item.scale, t)
+    residual = np.asarray(lin.r[:, 0, 0])
+    np.testing.assert_allclose(residual[: t.size], eq3_target(t) - y, atol=1e-6)
+    jacobian = np.asarray(lin.jac[:, : t.size, 0, 0])
+    for i, e in enumerate(np.eye(3)):
+        y_up, _, _ = python_control_runs(case, (theta + step * e) * item.scale, t)
+        y_down, _, _ = python_control_runs(case, (theta - step * e) * item.scale, t)
+        np.testing.assert_allclose(jacobian[i], -(y_up - y_down) / (2 * step), atol=1e-4)
