@@ -11,13 +11,12 @@ Per problem (``P`` of a chunk, each one or more lanes):
    not win; the best candidate whose closed loop is stable (every member's) is kept
    (:mod:`sostiae_jax.stability`);
 4. *hop* (problems whose objective is known to have narrow or run-away basins only, see
-   :attr:`sostiae_jax.batching.Prepared.hard`: right-half-plane poles or zeros, a lightly
-   damped pair, a 2-DOF controller): basins that no screened start falls into (an unstable
-   FOPDT: a second basin 3.5 % lower, reached from under one start in 64; 2-DOF PID with
-   ``c = 0`` on 1/(s+1)^3: 5 % lower at the gain cap; ``tests/test_search.py``), so ``hops``
-   rounds of basin hopping follow: ``starts`` points scattered around the best point by factors
-   of up to :data:`HOP_SPREAD` per gain, the ``refine`` best refined, the best stable one kept if it is
-   lower on the reporting grid;
+   :attr:`sostiae_jax.batching.Prepared.hard`: right-half-plane poles or zeros, a lightly damped
+   pair, a 2-DOF controller): basins that no screened start falls into (an unstable FOPDT: a second
+   basin 3.5 % lower, reached from under one start in 64; 2-DOF PID with ``c = 0`` on 1/(s+1)^3: 5 %
+   lower at the gain cap; ``tests/test_search.py``), so ``hops`` rounds of basin hopping follow:
+   ``starts`` points scattered around the best point by factors of up to :data:`HOP_SPREAD` per
+   gain, the ``refine`` best refined, the best stable one kept if it is lower on the reporting grid;
 5. *polish*: Gauss-Newton on the reporting grid from there until it converges (at most
    ``polish_iterations``); the polished point is kept if it is still stable.
 
