@@ -3,23 +3,35 @@ streaming results, progress.
 
 :func:`tune_problems` prepares every problem, cuts chunks (:func:`sostiae_jax.batching.plan_chunks`)
 and runs them: one after another in this process, or submitted to a
-``concurrent.futures.Executor`` (``workers=N`` creates a local pool of spawned processes;
-``executor=`` takes any executor: a Dask ``Client(...).get_executor()``, an ``mpi4py``
-``MPIPoolExecutor``, a ``ProcessPoolExecutor``). Results stream back as chunks finish: each
-finished chunk is handed to ``on_chunk(indices, results)`` once (so a caller can write its rows
-atomically as they come) and the progress bar moves; the return value is in input order. The
-package never shuts down an executor it was given. Ctrl-C (:mod:`sostiae_jax.interrupt`) stops
-the run after the current jitted call: the pending chunks are cancelled, the package's own
-worker processes are stopped, and :class:`~sostiae_jax.interrupt.Interrupted` (a
-``KeyboardInterrupt``) propagates; every chunk finished before it has been handed over.
+``concurrent.futures.Executor``: ``workers=N`` creates a local pool of spawned processes (the
+zero-setup default); ``executor=`` takes any executor the caller owns, such as a Dask
+``distributed.Client(...).get_executor(pure=False)`` (see :mod:`sostiae_jax.cluster`), an
+``mpi4py`` ``MPIPoolExecutor`` or a ``ProcessPoolExecutor``. Both go through the same loop
+(:func:`_stream`). Results stream back as chunks finish: each finished chunk is handed to
+``on_chunk(indices, results)`` exactly once (so a caller can write its rows atomically as they
+come) and the progress bar moves; the return value is in input order. The package never shuts
+down an executor it was given.
+
+Faults. A worker of the package's own pool that dies (killed, out of memory) breaks a
+``ProcessPoolExecutor`` (``BrokenProcessPool``; it has no retries): the runner then starts a new
+pool and resubmits the chunks that had not finished, at most :data:`RESTARTS` times (each
+restart is logged as a warning by the ``sostiae_jax.runner`` logger). Dask reruns the chunk of
+a dead worker itself. An executor the caller owns is never restarted: its errors propagate.
+
+Ctrl-C (:mod:`sostiae_jax.interrupt`) stops the run after the current jitted call: the pending
+chunks are cancelled, the package's own worker processes are stopped, and
+:class:`~sostiae_jax.interrupt.Interrupted` (a ``KeyboardInterrupt``) propagates; every chunk
+finished before it has been handed over.
 """
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from .batching import Prepared, Problem, make_chunk, plan_chunks, prepare
@@ -28,7 +40,9 @@ from .interrupt import check, deferred_sigint
 from .report import report_chunk
 from .search import search_chunk
 
-__all__ = ["tune_problems", "run_chunk", "OnChunk"]
+__all__ = ["tune_problems", "run_chunk", "OnChunk", "RESTARTS"]
+
+_log = logging.getLogger(__name__)
 
 OnChunk = Callable[[list[int], list[Any]], None]
 
@@ -108,22 +122,34 @@ def tune_problems(
     so this pays off on long runs and on machines with more cores than one XLA computation
     uses); ``worker_env``, one mapping per worker, is put into each worker's environment before
     JAX starts there (e.g. ``CUDA_VISIBLE_DEVICES``). ``executor`` submits chunks to an executor
-    the caller owns.
+    the caller owns; its workers' environment is set by whoever starts them, so ``worker_env``
+    cannot go with it.
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers={workers!r}: must be a positive integer")
+    if executor is not None:
+        if not isinstance(executor, Executor):
+            hint = (
+                "for a distributed.Client pass client.get_executor(pure=False)"
+                if hasattr(executor, "get_executor")
+                else "pass e.g. distributed.Client(...).get_executor(pure=False) or a "
+                "ProcessPoolExecutor"
+            )
+            raise ValueError(
+                f"executor: {type(executor).__name__} is not a concurrent.futures.Executor; {hint}"
+            )
+        if workers != 1:
+            raise ValueError("workers, executor: give one of them (the executor has workers)")
+        if worker_env is not None:
+            raise ValueError(
+                "worker_env, executor: the environment belongs to whoever starts the executor's "
+                "workers (e.g. LocalCluster(env=...) or the nanny's environ config; see "
+                "sostiae_jax.cluster); worker_env is for workers=N"
+            )
     if worker_env is not None and len(worker_env) != workers:
         raise ValueError(
             f"worker_env: give one mapping per worker ({workers}), got {len(worker_env)}"
         )
-    if executor is not None:
-        if not isinstance(executor, Executor):
-            raise ValueError(
-                f"executor: {type(executor).__name__} is not a concurrent.futures.Executor; "
-                "pass e.g. distributed.Client(...).get_executor() or a ProcessPoolExecutor"
-            )
-        if workers != 1:
-            raise ValueError("workers, executor: give one of them (the executor has workers)")
     prepared = [prepare(problem, options) for problem in problems]
     parallel = workers if executor is None else _parallelism(executor)
     chunks = plan_chunks(prepared, options.chunk_size, parallel)
@@ -144,52 +170,117 @@ def tune_problems(
 
     try:
         with deferred_sigint():
-            if executor is None and workers == 1:
+            if executor is not None:
+                _stream(executor, chunks, problems, options, finished)
+            elif workers == 1:
                 for indices in chunks:
                     check()
                     finished(indices, run_chunk([prepared[i] for i in indices], options))
             else:
-                own = executor is None
-                pool = _local_pool(workers, worker_env) if executor is None else executor
-                try:
-                    _stream(pool, chunks, problems, options, finished)
-                except BaseException:
-                    if own:
-                        _stop(pool)
-                    raise
-                if own:
-                    pool.shutdown(wait=True)
+                _run_local(workers, worker_env, chunks, problems, options, finished)
     finally:
         if bar is not None:
             bar.close()
     return results
 
 
+#: How many times the package's own pool (``workers=N``) is started again after a worker
+#: process died, in one run.
+RESTARTS = 3
+
+
+def _run_local(workers, worker_env, chunks, problems, options, finished) -> None:
+    """Run ``chunks`` on the package's own pool; when a worker dies, start a new pool for the
+    chunks that did not finish (at most :data:`RESTARTS` times)."""
+    todo = list(chunks)
+    for attempt in range(RESTARTS + 1):
+        pool = _local_pool(workers, worker_env)
+        try:
+            todo = _stream(pool, todo, problems, options, finished, recover=True)
+        except BaseException:
+            _stop(pool)
+            raise
+        _stop(pool)  # every result is in: the idle workers need no slow, clean exit
+        if not todo:
+            return
+        if attempt < RESTARTS:
+            _log.warning(
+                "workers=%d: a worker process died; starting the pool "
+                "again for %d unfinished chunks (restart %d of at most %d)",
+                workers,
+                len(todo),
+                attempt + 1,
+                RESTARTS,
+            )
+    raise BrokenProcessPool(
+        f"workers={workers}: worker processes died {RESTARTS + 1} times in this run; "
+        f"{sum(len(c) for c in todo)} cases in {len(todo)} chunks were not tuned (every chunk "
+        "finished before was handed over)"
+    )
+
+
 def _stop(pool: Executor) -> None:
     """Stop the package's own pool at once: cancel what waits, end the running workers."""
-    processes = list(getattr(pool, "_processes", {}).values())
+    processes = list((getattr(pool, "_processes", None) or {}).values())
     pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
         if process.is_alive():
             process.terminate()
 
 
-def _stream(pool: Executor, chunks, problems, options, finished) -> None:
-    """Submit every chunk, hand results over as they finish, cancel the rest on an error."""
-    pending: dict[Future, list[int]] = {
-        pool.submit(_run_problems, [problems[i] for i in indices], options): indices
-        for indices in chunks
-    }
+def _stream(pool: Executor, chunks, problems, options, finished, *, recover: bool = False):
+    """Submit every chunk, hand results over as they finish, cancel the rest on an error.
+
+    With ``recover`` (the package's own pool), a broken pool is not an error: the chunks that
+    finished are handed over and the ones that did not are returned, in order, to be run again.
+    Otherwise (or when nothing broke) returns ``[]``.
+    """
+    pending: dict[Future, list[int]] = {}
+    unsent: list[list[int]] = []
     try:
+        for number, indices in enumerate(chunks):
+            try:
+                future = pool.submit(_run_problems, [problems[i] for i in indices], options)
+            except BrokenProcessPool:
+                if not recover:
+                    raise
+                unsent = list(chunks[number:])
+                break
+            except RuntimeError as error:
+                if not recover and not pending and "after shutdown" in str(error):
+                    raise ValueError(
+                        f"executor: it has been shut down ({error}); pass a running one"
+                    ) from None
+                raise
+            pending[future] = indices
+        if unsent:
+            return _salvage(pending, finished) + unsent
         while pending:
             done, _ = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
             check()
             for future in done:
+                if recover and isinstance(future.exception(), BrokenProcessPool):
+                    return _salvage(pending, finished)
                 finished(pending.pop(future), future.result())
     except BaseException:
         for future in pending:
             future.cancel()
         raise
+    return []
+
+
+def _salvage(pending: dict[Future, list[int]], finished) -> list[list[int]]:
+    """After the pool broke: hand over the chunks whose results had come, return the others."""
+    wait(pending, timeout=30.0)  # a broken pool fails every pending future at once
+    lost = []
+    for future, indices in list(pending.items()):
+        del pending[future]
+        if future.done() and not future.cancelled() and future.exception() is None:
+            finished(indices, future.result())
+        else:
+            future.cancel()
+            lost.append(indices)
+    return lost
 
 
 def problems_of(cases: Sequence[Case]) -> list[Problem]:

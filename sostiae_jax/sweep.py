@@ -152,22 +152,22 @@ def _family(entry: dict[str, Any], where: str) -> list[Any]:
 
     if "members" in entry:
         if any(k in entry for k in ("expr", "parameters", "samples")):
-            raise ValueError(f"{where}: give members, or expr with parameters or samples")
+            raise ValueError("give members, or expr with parameters or samples")
         members = entry["members"]
         if not isinstance(members, list) or not all(isinstance(m, str) for m in members):
-            raise ValueError(f'{where}: members must be a list of expressions, e.g. ["1/(s+1)"]')
+            raise ValueError('members must be a list of expressions, e.g. ["1/(s+1)"]')
         return members
     if not isinstance(entry.get("expr"), str):
-        raise ValueError(f'{where}: give expr = "k/(s+1)^3" with parameters, or members')
+        raise ValueError('give expr = "k/(s+1)^3" with parameters, or members')
     points = entry.get("points", 3)
     if "samples" in entry:
         if "parameters" in entry:
-            raise ValueError(f"{where}: give parameters or samples, not both")
+            raise ValueError("give parameters or samples, not both")
         samples = _check_keys(entry["samples"], tuple(entry["samples"]), f"{where}.samples")
         return plant_family(entry["expr"], samples=samples)
     parameters = entry.get("parameters")
     if not isinstance(parameters, dict) or not parameters:
-        raise ValueError(f"{where}: give parameters = {{k = [0.8, 1.25]}} (or samples)")
+        raise ValueError("give parameters = {k = [0.8, 1.25]} (or samples)")
     return plant_family(entry["expr"], points=points, **parameters)
 
 

@@ -159,7 +159,11 @@ def captured_cases(monkeypatch):
         calls.append((list(cases), options, kwargs))
         raise KeyboardInterrupt  # stop there: the command reports it and exits 130
 
+    def fake_tune_problems(problems, options, **kwargs):  # the sweep's door (it has families)
+        return fake_tune_cases([p.lead for p in problems], options, **kwargs)
+
     monkeypatch.setattr(sj.api, "tune_cases", fake_tune_cases)
+    monkeypatch.setattr(sj.runner, "tune_problems", fake_tune_problems)
     return calls
 
 
@@ -276,7 +280,9 @@ def test_tune_batch_new_columns_expressions_and_flag_defaults(tmp_path, capsys):
     assert [r["criterion"] for r in rows] == ["itae", "ise"]  # the flag fills the empty cell
     assert [r["setpoint_weight"] for r in rows] == ["1.0", "0.5"]
     assert [r["derivative_weight"] for r in rows] == ["0.0", "0.0"]  # no column: the flag
-    assert rows[0]["plant"] == "1/(s+1)^3" and all(r["status"] == "successful" for r in rows)
+    assert rows[0]["plant"] == "1/(s+1)^3"
+    # with c = 0 the optimum may run off to the gain cap (DESIGN-NOTES); the status says so
+    assert all(r["status"] in ("successful", "gain_at_upper_bound") for r in rows)
     assert list(rows[0])[:6] == ["case", "plant", "ts", "po", "criterion", "setpoint_weight"]
 
 

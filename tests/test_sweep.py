@@ -145,7 +145,11 @@ PLANT = "[[plant]]\nexpr = '1/(s+1)^2'\n"
         (GRID + "rid = 1\n" + PLANT, "grid: unknown key 'rid'"),
         ("[gird]\nts = [1]\n", "config: unknown key 'gird' (did you mean grid?)"),
         ("[grid]\nts = {start = 1, stop = 2, nmu = 3}\npo = [1]\n" + PLANT, "'nmu'"),
-        ("[[family]]\nname = 'x'\n" + GRID + PLANT, "unknown key 'family'"),
+        ("[[family]]\nname = 'x'\n" + GRID + PLANT, "family 1 (x): give expr"),
+        (
+            "[[family]]\nexpr = 'k/(s+1)'\nparameters = {k = [1, 2]}\nsize = 2\n" + GRID,
+            "unknown key 'size'",
+        ),
         # missing or malformed tables
         ("[grid]\nts = [1]\n", "ts and po"),
         (GRID, "[[plant]]"),
