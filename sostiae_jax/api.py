@@ -8,6 +8,7 @@ Arguments are validated here, once (:mod:`sostiae_jax.case`); the work is done b
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
 from typing import Any
@@ -137,9 +138,10 @@ def _as_list(value: Any, count: int, name: str) -> list[Any]:
 
 
 def _is_one_plant(plants: Any) -> bool:
-    import control
-
-    if isinstance(plants, str | Plant | control.TransferFunction | control.StateSpace):
+    if isinstance(plants, str | Plant):
+        return True
+    control = sys.modules.get("control")  # a control object implies the caller imported it
+    if control is not None and isinstance(plants, control.TransferFunction | control.StateSpace):
         return True
     return isinstance(plants, tuple) and len(plants) == 2 and np.ndim(plants[0]) == 1
 

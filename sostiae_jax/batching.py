@@ -141,14 +141,29 @@ class Prepared:
         return False
 
 
+def pade(delay: float, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``(order, order)`` Pade approximation of ``e^{-delay s}``, ``(num, den)`` monic, by
+    the recurrence of Golub and van Loan (Matrix Computations, alg. 11.3.1), as
+    ``control.pade`` computes it (tested against it; written here so that the package does not
+    import python-control, which costs a second at start-up)."""
+    num = np.zeros(order + 1)
+    den = np.zeros(order + 1)
+    num[-1] = den[-1] = 1.0
+    cn = cd = 1.0
+    for k in range(1, order + 1):
+        cn *= -delay * (order - k + 1) / (2 * order - k + 1) / k
+        cd *= delay * (order - k + 1) / (2 * order - k + 1) / k
+        num[order - k] = cn
+        den[order - k] = cd
+    return num / den[0], den / den[0]
+
+
 def _pade_stand_in(plant: Plant):
     from .plant import Realisation
 
     if plant.delay == 0.0:
         return plant.a, plant.b, plant.c, plant.d
-    import control
-
-    num, den = control.pade(plant.delay, PADE_ORDER)
+    num, den = pade(plant.delay, PADE_ORDER)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ad, bd, cd, dd = _realise(np.asarray(num), np.asarray(den))

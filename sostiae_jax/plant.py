@@ -14,10 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import control
 import numpy as np
-import scipy.linalg
-import scipy.signal
 
 from .expr import parse_plant_expression
 
@@ -79,8 +76,10 @@ class Plant:
         """First Markov parameter ``c b`` (non-zero exactly when the relative degree is 1)."""
         return float(self.c @ self.b)
 
-    def tf(self) -> control.TransferFunction:
+    def tf(self):
         """``G(s)`` without the dead time, as a ``control.TransferFunction``."""
+        import control
+
         return control.tf(self.num.tolist(), self.den.tolist())
 
     def frequency_response(self, omega: np.ndarray) -> np.ndarray:
@@ -103,6 +102,8 @@ class Plant:
         augmented = np.zeros((n + 1, n + 1))
         augmented[:n, :n] = self.a
         augmented[:n, n] = self.b
+        import scipy.linalg
+
         transition = scipy.linalg.expm(augmented * h)
         return transition[:n, :n], transition[:n, n]
 
@@ -126,10 +127,20 @@ class Plant:
         return text + (f"*exp(-{self.delay:g}s)" if self.delay else "")
 
 
+def _control_if_imported():
+    """python-control, if the caller has imported it (a control object can only come from a
+    caller that did; the package does not import it at start-up, which costs a second)."""
+    import sys
+
+    return sys.modules.get("control")
+
+
 Realisation = tuple[np.ndarray, np.ndarray, np.ndarray, float]
 
 
 def _realise(num: np.ndarray, den: np.ndarray) -> Realisation:
+    import scipy.signal
+
     a, b, c, d = scipy.signal.tf2ss(num, den)
     if a.size == 0:
         return np.zeros((0, 0)), np.zeros(0), np.zeros(0), float(np.ravel(d)[0])
@@ -137,6 +148,8 @@ def _realise(num: np.ndarray, den: np.ndarray) -> Realisation:
 
 
 def _balance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: Any) -> Realisation:
+    import scipy.linalg
+
     a_bal, scale = scipy.linalg.matrix_balance(a, permute=False, separate=True)
     scale = np.asarray(scale[0], dtype=np.float64)
     b_bal = np.ravel(b) / scale
@@ -207,7 +220,8 @@ def as_plant(plant: PlantLike, delay: float | None = None, name: str = "") -> Pl
     if isinstance(plant, str):
         num, den, expr_delay = parse_plant_expression(plant)
         return _from_coefficients(num, den, expr_delay + extra_delay, name)
-    if isinstance(plant, control.StateSpace | control.TransferFunction):
+    control = _control_if_imported()
+    if control is not None and isinstance(plant, control.StateSpace | control.TransferFunction):
         if not plant.isctime(strict=False) or (plant.dt not in (0, None)):
             raise ValueError("plant: only continuous-time systems are supported (dt = 0)")
         if plant.ninputs != 1 or plant.noutputs != 1:

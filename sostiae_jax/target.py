@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 
-import control
 import numpy as np
 
 __all__ = [
@@ -51,13 +50,15 @@ def natural_frequency(ts: float, zeta: float) -> float:
     return 4.0 / (zeta * ts)
 
 
-def target_tf(ts: float, po: float) -> control.TransferFunction:
+def target_tf(ts: float, po: float):
     """The target ``wn^2 / (s^2 + 2 zeta wn s + wn^2)`` as a ``control.TransferFunction`` (eq. 3).
 
     >>> tf = target_tf(2.5, 1.0)
     >>> [round(float(c), 4) for c in tf.den[0][0]]
     [1.0, 3.2, 3.7514]
     """
+    import control
+
     zeta = damping_ratio(po)
     wn = natural_frequency(ts, zeta)
     return control.tf([wn**2], [1.0, 2.0 * zeta * wn, wn**2])

@@ -183,3 +183,15 @@ def test_a_lane_is_independent_of_its_batch():
         assert getattr(within, key) == pytest.approx(getattr(alone, key), rel=1e-6)
     assert within.status == alone.status == sj.Status.SUCCESSFUL
     np.testing.assert_allclose(within.y, alone.y, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("delay, order", [(0.5, 8), (2.0, 3), (1e-3, 8), (7.0, 1)])
+def test_pade_is_python_controls(delay, order):
+    import control
+
+    from sostiae_jax.batching import pade
+
+    num, den = pade(delay, order)
+    expected_num, expected_den = control.pade(delay, order)
+    np.testing.assert_allclose(num, expected_num, rtol=1e-12)
+    np.testing.assert_allclose(den, expected_den, rtol=1e-12)
