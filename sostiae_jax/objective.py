@@ -39,13 +39,14 @@ import numpy as np
 
 from .controller import continuous_law, frequency_response, high_frequency_gain, sampled_law
 from .lanes import continuous_response_lanes
-from .simulate import LaneArrays, delay_response, sampled_response
+from .simulate import LaneArrays, continuous_response, delay_response, sampled_response
 
 __all__ = [
     "KernelSpec",
     "GridArrays",
     "Linearisation",
     "objective",
+    "lane_objective",
     "linearise",
     "model_weights",
     "block_names",
@@ -70,7 +71,9 @@ class KernelSpec(NamedTuple):
     ``kind``: ``"lanes"`` (no dead time, batch-last kernel), ``"delay"`` or ``"sampled"``;
     ``n_steps``: grid length; ``ring``: delay-line length (delay kernel); ``substeps`` and
     ``max_delay``: steps per period and the longest dead time in periods (sampled kernel);
-    ``use_load``, ``use_u``, ``use_freq``, ``use_noise``: which optional blocks exist.
+    ``use_load``, ``use_u``, ``use_freq``, ``use_noise``: which optional blocks exist;
+    ``reference``: simulate loops without dead time by the reference kernel (differentiable by
+    ``jax.grad``) instead of the batch-last one.
     """
 
     kind: str
@@ -82,6 +85,7 @@ class KernelSpec(NamedTuple):
     use_u: bool = False
     use_freq: bool = False
     use_noise: bool = False
+    reference: bool = False
 
 
 class GridArrays(NamedTuple):
@@ -122,9 +126,11 @@ def _tile(tree, count: int):
 
 def responses(lanes: LaneArrays, gains, exo, spec: KernelSpec, with_u: bool):
     """``(y (N+1, M), u (N+1, M) or None, ok (M,))`` of ``M`` lanes by the kernel of ``spec``."""
-    if spec.kind == "lanes":
+    if spec.kind == "lanes" and not spec.reference:
         return continuous_response_lanes(lanes, gains, exo, spec.n_steps, with_u)
-    if spec.kind == "delay":
+    if spec.kind == "lanes":
+        run = partial(continuous_response, n_steps=spec.n_steps)
+    elif spec.kind == "delay":
         run = partial(delay_response, n_steps=spec.n_steps, ring=spec.ring)
     else:
         run = partial(
@@ -235,6 +241,16 @@ def _total(blocks, items, ok):
         power = jnp.where(quadratic[:, None, :], magnitude * magnitude, magnitude)
         f = f + jnp.sum(weights[:, None, :] * power, axis=0)
     return jnp.where(ok & jnp.isfinite(f), f, jnp.inf)
+
+
+def lane_objective(row: GridArrays, theta, spec: KernelSpec):
+    """The objective of one lane (a :class:`GridArrays` row without the lane axis) at theta
+    ``(3,)``, by the reference kernels: differentiable (``jax.grad``, ``jax.jvp``) in theta and
+    in every array of ``row``. The research path (:mod:`sostiae_jax.gradient_search`) uses it."""
+    arrays = jax.tree_util.tree_map(lambda leaf: leaf[None], row)
+    spec = spec._replace(reference=True)
+    blocks, ok = _blocks(arrays, theta[None, None], spec)
+    return _total(blocks, block_weights(arrays, spec), ok)[0, 0]
 
 
 @partial(jax.jit, static_argnames=("spec",))

@@ -10,6 +10,7 @@ status. A robust problem's members are reported one by one and aggregated.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -233,6 +234,7 @@ def report_chunk(
 ) -> list[Any]:
     """A :class:`TuneResult` (or :class:`RobustResult`) per real problem of ``chunk``."""
     starts = options.starts if starts is None else starts
+    custom = getattr(outcome, "member_objective", None)
     member_results: dict[tuple[int, int], TuneResult] = {}
     for group in chunk.groups:
         if group.loops is None:
@@ -247,7 +249,7 @@ def report_chunk(
             if problem >= len(chunk.items) or (problem, member) in member_results:
                 continue
             poles = loop_poles(group.loops, gains[lane], lane)
-            member_results[(problem, member)] = _member_result(
+            result = _member_result(
                 group.members[lane],
                 gains[lane],
                 outcome.theta[problem],
@@ -260,6 +262,9 @@ def report_chunk(
                 starts,
                 outcome.evaluations,
             )
+            if custom is not None:  # a custom objective: its value, not the built-in one's
+                result = dataclasses.replace(result, objective=float(custom[problem, member]))
+            member_results[(problem, member)] = result
     results: list[Any] = []
     for index, item in enumerate(chunk.items):
         members = [member_results[(index, m)] for m in range(len(item.members))]

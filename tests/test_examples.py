@@ -37,3 +37,20 @@ def test_plant_family_csv(tmp_path, capsys):
     assert len(rows) == 4 and rows[0].startswith("name,")
     assert out.count("successful") == 3
     assert pytest.approx(0.2) == float(rows[1].split(",")[4])
+
+
+def test_custom_objective(capsys):
+    out = _run("custom_objective.py", [], capsys)
+    lines = out.splitlines()
+    tuned = [line for line in lines if "peak |u|" in line]
+    assert len(tuned) == 3 and all(line.endswith("successful") for line in tuned)
+    for line in tuned:  # the effort term lowers the peak control signal
+        ours, reference = (
+            float(x.split(")")[0]) for x in line.split("|u|")[1].split("(IAE tuning")
+        )
+        assert ours < reference
+    sensitivities = [line for line in lines if "(tuner:" in line]
+    assert len(sensitivities) == 3
+    for line in sensitivities:  # the differentiable IAE is the tuner's
+        value, tuner = float(line.split()[3]), float(line.split("tuner:")[1].rstrip(")"))
+        assert abs(value - tuner) <= 1e-4 * tuner
