@@ -117,7 +117,7 @@ def test_the_kernel_spec_has_only_the_blocks_a_chunk_uses():
         _case(load_weight=1.0),
         _case(structure="PIDF", tf=0.1, mt_max=1.3, u_max=5.0, noise_max=20.0),
     )
-    flags = [make_chunk([item], 1).groups[0].search.spec[5:] for item in (plain, loaded, limited)]
+    flags = [make_chunk([item], 1).groups[0].search.spec[5:9] for item in (plain, loaded, limited)]
     assert flags == [
         (False, False, False, False),
         (True, False, False, False),
