@@ -36,3 +36,59 @@ def configure_jax() -> None:
             jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         except OSError:
             pass  # a read-only home only costs compile time
+
+
+#: Fraction of the kernel's ``vm.max_map_count`` at which :func:`relieve_map_pressure` acts.
+MAP_FRACTION = 0.5
+
+_map_limit: list[int | None] = []
+
+
+def _max_map_count() -> int | None:
+    """The kernel's limit on memory maps per process (Linux), read once; None elsewhere."""
+    if not _map_limit:
+        try:
+            with open("/proc/sys/vm/max_map_count") as file:
+                _map_limit.append(int(file.read()))
+        except (OSError, ValueError):
+            _map_limit.append(None)
+    return _map_limit[0]
+
+
+def _map_count() -> int:
+    with open("/proc/self/maps", "rb") as file:
+        return file.read().count(b"\n")
+
+
+def relieve_map_pressure() -> bool:
+    """Drop JAX's compiled executables when this process nears its memory-map limit.
+
+    XLA's CPU backend maps each compiled program's code in many small pieces (about 500 maps
+    per set of chunk shapes here) and never unmaps them while the program is cached; Linux
+    allows 65530 maps per process by default, and past it the next program loaded crashes the
+    process (a segmentation fault inside XLA, not an exception). A long session that tunes
+    many differently shaped batches (a notebook, a sweep over horizons, a test suite) reaches
+    it. So before each chunk the runner calls this: above :data:`MAP_FRACTION` of the limit it
+    calls ``jax.clear_caches()``, and the next programs are compiled again or loaded from the
+    persistent cache. Returns whether it cleared; a no-op off Linux.
+    """
+    limit = _max_map_count()
+    if limit is None:
+        return False
+    try:
+        count = _map_count()
+    except OSError:
+        return False
+    if count < MAP_FRACTION * limit:
+        return False
+    import gc
+    import logging
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()
+    logging.getLogger("sostiae_jax.runner").info(
+        "%d of %d memory maps in use: cleared JAX's compiled programs", count, limit
+    )
+    return True

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from ._setup import relieve_map_pressure
 from .batching import Problem, make_chunk, plan_chunks, prepare
 from .case import CASE_OPTIONS, Case, TuneOptions, make_case, split_options
 from .plant import Plant, PlantLike
@@ -244,6 +245,7 @@ def evaluate_cases(cases: Sequence[Case], gains: Any) -> BatchResult:
     prepared = [prepare(Problem((case,)), options) for case in cases]
     results: list[Any] = [None] * len(cases)
     for indices in plan_chunks(prepared, options.chunk_size):
+        relieve_map_pressure()
         chunk = make_chunk([prepared[i] for i in indices], options.chunk_size)
         theta = np.zeros((chunk.size, 3))
         theta[: len(indices)] = gains[indices] / chunk.scale[: len(indices)]

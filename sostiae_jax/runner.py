@@ -34,6 +34,7 @@ from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExe
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+from ._setup import relieve_map_pressure
 from .batching import Prepared, Problem, make_chunk, plan_chunks, prepare
 from .case import Case, TuneOptions
 from .interrupt import check, deferred_sigint
@@ -49,6 +50,7 @@ OnChunk = Callable[[list[int], list[Any]], None]
 
 def run_chunk(items: Sequence[Prepared], options: TuneOptions) -> list[Any]:
     """Search and report one chunk of prepared problems (in this process)."""
+    relieve_map_pressure()
     chunk = make_chunk(list(items), options.chunk_size)
     outcome = search_chunk(chunk, options)
     return report_chunk(chunk, outcome, options)
