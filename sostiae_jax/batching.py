@@ -7,8 +7,8 @@ dead time, sampled controller), and for each group one :class:`GridBatch` per gr
 reporting): the jitted arrays, the static :class:`~sostiae_jax.objective.KernelSpec` and the
 Gauss-Newton model's weights.
 
-Padding rules (so that few programs are compiled): problems to a power of two up to the chunk
-size (padded with copies of the first), lanes of a group likewise, the plant order to a multiple
+Padding rules (so that few programs are compiled): problems to a power of two up to 64 and to a
+multiple of 64 beyond (padded with copies of the first), lanes of a group likewise, the plant order to a multiple
 of 4 (decoupled states), the search grid to a multiple of 64 steps and the reporting grid to 256,
 the delay line to a power of two. :func:`plan_chunks` orders problems by simulator, options and
 grid length before cutting chunks, so that short grids are not padded to the longest.
@@ -238,6 +238,12 @@ def _bucket(value: int, step: int) -> int:
     return max(step, int(math.ceil(value / step)) * step)
 
 
+def _batch_size(count: int) -> int:
+    """Padded batch size: a power of two up to 64, then a multiple of 64 (few shapes to
+    compile, little padding: 264 cases run as one batch of 320)."""
+    return _pow2(count) if count <= 64 else _bucket(count, 64)
+
+
 def _pow2(value: int) -> int:
     return 1 << max(0, int(math.ceil(math.log2(max(1, value)))))
 
@@ -437,7 +443,7 @@ class Chunk:
 
 def make_chunk(items: list[Prepared], chunk_size: int) -> Chunk:
     """Pad ``items`` (problems of one :func:`plan_chunks` key) to a fixed-shape chunk."""
-    size = max(min(_pow2(len(items)), _pow2(chunk_size)), len(items))
+    size = max(min(_batch_size(len(items)), _batch_size(chunk_size)), len(items))
     padded = items + [items[0]] * (size - len(items))
     key = items[0].key
     hard = items[0].hard
@@ -448,7 +454,7 @@ def make_chunk(items: list[Prepared], chunk_size: int) -> Chunk:
     groups = []
     for slots in by_key.values():
         lanes = (
-            _pow2(len(slots))
+            _batch_size(len(slots))
             if len(by_key) > 1 or any(len(item.members) > 1 for item in items)
             else len(slots)
         )

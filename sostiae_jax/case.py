@@ -77,7 +77,7 @@ class TuneOptions:
     polish_iterations: int = 60
     hops: int = 3
     seed: int = 0
-    chunk_size: int = 256
+    chunk_size: int = 512
     method: str = "gauss-newton"
     optimizer: Any = None
     steps: int = 200

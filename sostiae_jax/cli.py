@@ -47,7 +47,7 @@ _SEARCH_FLAGS = (
     ("--iterations", "iterations", int, "most Gauss-Newton iterations on the search grid (30)"),
     ("--polish-iterations", "polish_iterations", int, "most iterations on the reporting grid"),
     ("--seed", "seed", int, "seed of the random starts (default 0)"),
-    ("--chunk-size", "chunk_size", int, "cases per compiled batch (default 256)"),
+    ("--chunk-size", "chunk_size", int, "cases per compiled batch (default 512)"),
     ("--method", "method", str, "gauss-newton (default) or optax"),
 )
 

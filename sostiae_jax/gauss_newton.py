@@ -225,7 +225,7 @@ def gauss_newton_step(
 
 
 def projected_gauss_newton(
-    evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    evaluate: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
     theta0: np.ndarray,
     lower: np.ndarray,
     upper: np.ndarray,
@@ -235,8 +235,10 @@ def projected_gauss_newton(
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Batched projected Gauss-Newton with backtracking.
 
-    ``evaluate(theta (P, 3)) -> (f (P,), step (P, 3))`` evaluates every problem at once (one
-    jitted call). Each tries ``clip(theta + alpha step, lower, upper)``; the trial is kept only if
+    ``evaluate(theta (P, 3), active (P,)) -> (f (P,), step (P, 3))`` evaluates the problems at
+    once (one jitted call); it may leave out the converged ones (``active`` False: their values
+    are not used), which is how :func:`sostiae_jax.search.refine` saves the work of frozen
+    lanes. Each tries ``clip(theta + alpha step, lower, upper)``; the trial is kept only if
     ``f`` falls (so ``f`` never rises) and then brings the next step with it; otherwise ``alpha``
     is quartered. ``alpha`` doubles (up to 1) after a success. A problem has converged after
     ``patience`` tries in a row that gained less than ``tolerance`` relative and is then frozen
@@ -245,7 +247,7 @@ def projected_gauss_newton(
     evaluations)``.
     """
     theta = np.clip(np.asarray(theta0, dtype=np.float64), lower, upper)
-    f, step = evaluate(theta)
+    f, step = evaluate(theta, np.ones(theta.shape[0], dtype=bool))
     alpha = np.ones(theta.shape[0])
     stalls = np.where(np.isfinite(f), 0, patience)
     done = 0
@@ -254,7 +256,7 @@ def projected_gauss_newton(
             break
         done = iteration
         trial = np.clip(theta + alpha[:, None] * step, lower, upper)
-        f_t, step_t = evaluate(trial)
+        f_t, step_t = evaluate(trial, stalls < patience)
         accept = np.isfinite(f_t) & (f_t < f) & (stalls < patience)
         gained = accept & (f - f_t > tolerance * np.abs(f))
         stalls = np.where(gained, 0, stalls + 1)

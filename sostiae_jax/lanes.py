@@ -159,5 +159,6 @@ def continuous_response_lanes(
     for k in range(1, ns):
         values = values + starts[:, None, None, k, :] * rows[None, :, :, k, :]
     values = (values + constant[None]).reshape(n_blocks * block, out.shape[0], -1)
-    values = values[: n_steps + 1]
+    # materialise the responses once: every consumer (criterion, model, Jacobian) reads them
+    values = jax.lax.optimization_barrier(values[: n_steps + 1])
     return values[:, 0], (values[:, 1] if with_u else None), ok

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -95,6 +96,26 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
 
 
+#: Converged lanes are left out of the evaluations once the active ones fit in a quarter of
+#: those evaluated (a ladder of batch sizes: all, 1/4, 1/16, 1/64, at least 8), so that a few
+#: slow lanes do not cost the whole batch (the polish's tail: 10 of 256 lanes still active
+#: after 55 iterations, measured on the paper's plants, benchmarks/README.md).
+COMPACTION = 4
+MIN_COMPACT = 8
+
+
+class _Compacted:
+    """The lanes of a single-group chunk evaluated at one level of the compaction ladder."""
+
+    def __init__(self, batch, lanes: np.ndarray, size: int):
+        self.lanes = lanes  # flattened (point, problem) lanes, padded by repeating the first
+        problems = jnp.asarray(lanes % size)
+        self.arrays = jax.tree_util.tree_map(lambda leaf: leaf[problems], batch.arrays)
+        index = lanes % size
+        self.weights = batch.weights[:, index]
+        self.quadratic = None if batch.quadratic is None else batch.quadratic[:, index]
+
+
 def refine(
     chunk: Chunk,
     role: str,
@@ -119,11 +140,14 @@ def refine(
                 None if quadratic is None else np.tile(quadratic, (1, points)),
             )
         )
+    total = points * chunk.size
+    ladder = [max(MIN_COMPACT, -(-total // COMPACTION**k)) for k in range(1, 4)]
+    ladder = [size for size in ladder if size < total]
+    compacted: list[_Compacted] = []
 
-    def evaluate(flat: np.ndarray):
+    def evaluate_all(flat: np.ndarray):
         current = flat.reshape(points, chunk.size, 3)
         models = []
-        check()
         for group, (weights, quadratic) in zip(chunk.groups, tiled, strict=True):
             batch = group.batch(role)
             lane_theta = jnp.asarray(current[:, _lane_problems(group)])
@@ -132,6 +156,32 @@ def refine(
         f_lanes = np.concatenate([np.asarray(lin.f).reshape(-1) for lin, _, _ in models])
         step = gauss_newton_step(models, flat, lower, upper, members)
         return aggregate(f_lanes, members), step
+
+    def evaluate(flat: np.ndarray, active: np.ndarray):
+        check()
+        live = np.nonzero(active)[0]
+        if members is not None or not ladder or live.size > ladder[0]:
+            if not compacted:
+                return evaluate_all(flat)
+        fits = [size for size in ladder if size >= live.size]
+        if fits and (not compacted or fits[-1] < compacted[-1].lanes.size):
+            size = fits[-1]
+            lanes = np.concatenate([live, np.full(size - live.size, live[0])])
+            compacted.append(_Compacted(chunk.groups[0].batch(role), lanes, chunk.size))
+        part = compacted[-1]
+        batch = chunk.groups[0].batch(role)
+        lin = linearise(part.arrays, jnp.asarray(flat[part.lanes][None]), batch.spec)
+        step_part = gauss_newton_step(
+            [(lin, part.weights, part.quadratic)],
+            flat[part.lanes],
+            lower[part.lanes],
+            upper[part.lanes],
+        )
+        f = np.full(total, np.inf)
+        step = np.zeros_like(flat)
+        f[part.lanes] = np.asarray(lin.f).reshape(-1)
+        step[part.lanes] = step_part
+        return f, step
 
     flat, f, evaluations = projected_gauss_newton(
         evaluate, theta.reshape(-1, 3), lower, upper, iterations, tolerance=tolerance

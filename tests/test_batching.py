@@ -195,3 +195,12 @@ def test_pade_is_python_controls(delay, order):
     expected_num, expected_den = control.pade(delay, order)
     np.testing.assert_allclose(num, expected_num, rtol=1e-12)
     np.testing.assert_allclose(den, expected_den, rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "count, size", [(1, 1), (5, 8), (64, 64), (65, 128), (200, 256), (264, 320), (512, 512)]
+)
+def test_batch_sizes_are_powers_of_two_up_to_64_then_multiples_of_64(count, size):
+    from sostiae_jax.batching import _batch_size
+
+    assert _batch_size(count) == size

@@ -152,7 +152,7 @@ def test_projected_gauss_newton_never_rises_and_respects_bounds():
     lower, upper = np.zeros((2, 3)), np.full((2, 3), 1.0)
     history = []
 
-    def evaluate(theta):
+    def evaluate(theta, active):
         f = np.abs(theta - a).sum(axis=1)
         history.append(f)
         return f, 2.0 * (a - theta)  # overshooting steps: the backtracking must cut them
