@@ -7,11 +7,12 @@ dead time, sampled controller), and for each group one :class:`GridBatch` per gr
 reporting): the jitted arrays, the static :class:`~sostiae_jax.objective.KernelSpec` and the
 Gauss-Newton model's weights.
 
-Padding rules (so that few programs are compiled): problems to a power of two up to 64 and to a
-multiple of 64 beyond (padded with copies of the first), lanes of a group likewise, the plant order to a multiple
-of 4 (decoupled states), the search grid to a multiple of 64 steps and the reporting grid to 256,
-the delay line to a power of two. :func:`plan_chunks` orders problems by simulator, options and
-grid length before cutting chunks, so that short grids are not padded to the longest.
+Padding rules (so that few programs are compiled): problems to a power of two up to 64 and to
+a multiple of 64 beyond (padded with copies of the first), lanes of a group likewise, the plant
+order to a multiple of 4 (decoupled states), the search grid to a multiple of 64 steps and the
+reporting grid to 256, the delay line to a power of two. :func:`plan_chunks` orders problems by
+simulator, options and grid length before cutting chunks, so that short grids are not padded to
+the longest.
 """
 
 from __future__ import annotations
