@@ -97,11 +97,13 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
 
 
 #: Converged lanes are left out of the evaluations once the active ones fit in a quarter of
-#: those evaluated (a ladder of batch sizes: all, 1/4, 1/16, 1/64, at least 8), so that a few
+#: those evaluated (a ladder of batch sizes: all, 1/4, 1/16, 1/64, at least 64), so that a few
 #: slow lanes do not cost the whole batch (the polish's tail: 10 of 256 lanes still active
-#: after 55 iterations, measured on the paper's plants, benchmarks/README.md).
+#: after 55 iterations, measured on the paper's plants, benchmarks/README.md). Batches of 64
+#: lanes or fewer are never compacted: each size is one more compiled program (about 1 s),
+#: and the 264-case grid ran as fast with a floor of 64 as with 8 (5.5 s vs 5.75 s warm).
 COMPACTION = 4
-MIN_COMPACT = 8
+MIN_COMPACT = 64
 
 
 class _Compacted:

@@ -78,3 +78,21 @@ def test_ms_limit_is_enforced_on_astroms_benchmark(paper_numbers):
     s = 1j * w
     loop = (limited.kp + limited.ki / s) / (s + 1) ** 3
     assert np.max(np.abs(1 / (1 + loop))) <= 1.6 * 1.01
+
+
+def test_compacting_converged_lanes_changes_no_result(monkeypatch):
+    # the refine/polish loop evaluates only active lanes once they fit a quarter of the batch;
+    # lanes are independent, so the gains must be those of evaluating every lane every time
+    import sostiae_jax.search as search
+
+    plants = [([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])]
+    monkeypatch.setattr(search, "COMPACTION", 10**9)  # never compact
+    full = sj.tune_batch(plants, ts=2.5, po=1.0)
+    monkeypatch.setattr(search, "COMPACTION", 4)
+    monkeypatch.setattr(search, "MIN_COMPACT", 8)  # down to 8 of 256 refine lanes
+    compacted = sj.tune_batch(plants, ts=2.5, po=1.0)
+    for key in ("kp", "ki", "kd"):
+        np.testing.assert_allclose(
+            getattr(compacted, key), getattr(full, key), rtol=1e-9, atol=1e-12
+        )
+    np.testing.assert_allclose(compacted.objective, full.objective, rtol=1e-12)
