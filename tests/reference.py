@@ -10,6 +10,7 @@ equation with a history buffer, or from a sample-by-sample simulation of ``contr
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -293,6 +294,43 @@ def scipy_minimum(case, seed=0, generations=60, polish=200):
 
 # The child gets Python's default SIGINT handler whatever this test process inherited (a
 # shell's background job inherits SIGINT ignored, which the package rightly respects).
+def eq3_target(t, ts=2.5, po=1.0):
+    """The eq. (3) target's unit-step response, by python-control (eqs. 1-2 written out)."""
+    zeta = 1.0 if po == 0 else -math.log(po / 100) / math.sqrt(math.pi**2 + math.log(po / 100) ** 2)
+    wn = 4.0 / (zeta * ts)
+    _, y = control.step_response(control.tf([wn**2], [1.0, 2 * zeta * wn, wn**2]), t)
+    return y
+
+
+def criterion(name, t, error):
+    """The IAE, ISE or ITAE of ``error`` on ``t`` by NumPy's trapezoid rule."""
+    integrand = {"iae": np.abs(error), "ise": error**2, "itae": t * np.abs(error)}[name]
+    return float(np.trapezoid(integrand, t))
+
+
+def python_control_runs(case, gains, t):
+    """``(y, u or None, y_load)`` of a continuous case without dead time, by python-control."""
+    plant = case.plant
+    to_y, to_u, load_to_y = closed_loops(
+        plant.num,
+        plant.den,
+        gains,
+        case.structure,
+        case.tf,
+        case.setpoint_weight,
+        case.derivative_weight,
+    )
+    proper = len(to_u.num[0][0]) <= len(to_u.den[0][0])  # not with the ideal derivative's kick
+    u = control.step_response(to_u, t)[1] if proper else None
+    return control.step_response(to_y, t)[1], u, control.step_response(load_to_y, t)[1]
+
+
+def search_value(case, gains):
+    """The objective the search minimises (:func:`search_objective`) at absolute gains."""
+    evaluate, _, _ = search_objective(case)
+    return float(evaluate(np.atleast_2d(gains))[0])
+
+
 _SHIM = (
     "import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
     "runpy.run_module('sostiae_jax', run_name='__main__')"

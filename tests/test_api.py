@@ -11,7 +11,14 @@ import control
 import numpy as np
 import pytest
 import scipy.optimize
-from reference import closed_loops, scipy_minimum, search_objective
+from reference import (
+    criterion,
+    eq3_target,
+    python_control_runs,
+    scipy_minimum,
+    search_objective,
+    search_value,
+)
 
 import sostiae_jax as sj
 
@@ -166,41 +173,6 @@ def test_tune_and_tune_batch_pass_case_options_to_every_case(monkeypatch):
 # --- one batch mixing every option: the optima, the trends, the limits, the exports ------------
 
 TS, PO = 2.5, 1.0
-
-
-def eq3_target(t, ts=TS, po=PO):
-    """The eq. (3) target's unit-step response, by python-control (eqs. 1-2 written out)."""
-    zeta = 1.0 if po == 0 else -math.log(po / 100) / math.sqrt(math.pi**2 + math.log(po / 100) ** 2)
-    wn = 4.0 / (zeta * ts)
-    _, y = control.step_response(control.tf([wn**2], [1.0, 2 * zeta * wn, wn**2]), t)
-    return y
-
-
-def criterion(name, t, error):
-    integrand = {"iae": np.abs(error), "ise": error**2, "itae": t * np.abs(error)}[name]
-    return float(np.trapezoid(integrand, t))
-
-
-def python_control_runs(case, gains, t):
-    """``(y, u or None, y_load)`` of a continuous case without dead time, by python-control."""
-    plant = case.plant
-    to_y, to_u, load_to_y = closed_loops(
-        plant.num,
-        plant.den,
-        gains,
-        case.structure,
-        case.tf,
-        case.setpoint_weight,
-        case.derivative_weight,
-    )
-    proper = len(to_u.num[0][0]) <= len(to_u.den[0][0])  # not with the ideal derivative's kick
-    u = control.step_response(to_u, t)[1] if proper else None
-    return control.step_response(to_y, t)[1], u, control.step_response(load_to_y, t)[1]
-
-
-def search_value(case, gains):
-    evaluate, _, _ = search_objective(case)
-    return float(evaluate(np.atleast_2d(gains))[0])
 
 
 TUNED = [

@@ -19,6 +19,8 @@ import pytest
 from reference import (
     closed_loops,
     controller,
+    criterion,
+    eq3_target,
     independent_figures_of,
     reference_part,
     rk4_delay_response,
@@ -30,19 +32,6 @@ import sostiae_jax as sj
 
 TS, PO = 2.5, 1.0  # one horizon (12.5 s, dt = 0.01) for every evaluation: one grid shape
 CRITERIA = ("iae", "ise", "itae")
-
-
-def eq3_target(t, ts=TS, po=PO):
-    """The eq. (3) target's unit-step response, by python-control."""
-    zeta = 1.0 if po == 0 else -math.log(po / 100) / math.sqrt(math.pi**2 + math.log(po / 100) ** 2)
-    wn = 4.0 / (zeta * ts)
-    _, y = control.step_response(control.tf([wn**2], [1.0, 2 * zeta * wn, wn**2]), t)
-    return y
-
-
-def criterion(name, t, error):
-    integrand = {"iae": np.abs(error), "ise": error**2, "itae": t * np.abs(error)}[name]
-    return float(np.trapezoid(integrand, t))
 
 
 @functools.cache
