@@ -55,10 +55,9 @@ from .interrupt import check
 from .objective import Y_CLIP, GridArrays, KernelSpec
 from .objective import lane_objective as objective_lane
 from .search import (
-    HOP_SPREAD,
-    START_LOW,
     SearchOutcome,
     _select,
+    hop_points,
     objective_values,
     stable_candidates,
     start_points,
@@ -516,13 +515,9 @@ def _search(chunk: Chunk, options: TuneOptions) -> _Search:
 def _hop(search: _Search, chosen: np.ndarray, value: np.ndarray) -> np.ndarray:
     """The default search's basin hopping around ``chosen (P, 3)``, refined by optax."""
     chunk, options = search.chunk, search.options
-    floor = np.where(chunk.upper > chunk.lower, START_LOW, 0.0)
     count = min(options.refine, options.starts)
     for round_ in range(options.hops):
-        rng = np.random.default_rng([options.seed, round_ + 1])
-        spread = np.log(HOP_SPREAD)
-        factors = np.exp(rng.uniform(-spread, spread, size=(options.starts, 1, 3)))
-        points = np.clip(np.maximum(chosen, floor)[None] * factors, chunk.lower, chunk.upper)
+        points = hop_points(chunk, options, chosen, round_)
         refined, decided, _ = search.refine_best(points, count, keep_first=False)
         candidates = refined.transpose(1, 0, 2)
         candidate, stable = _select(chunk, candidates, decided.T)

@@ -230,16 +230,23 @@ def _refine_best(chunk: Chunk, points: np.ndarray, count: int, iterations: int):
     return refined, objective_values(chunk, "report", refined), evaluations
 
 
+def hop_points(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, round_: int) -> np.ndarray:
+    """Round ``round_``'s ``options.starts`` points ``(S, P, 3)`` scattered log-uniformly within
+    a factor :data:`HOP_SPREAD` of ``chosen (P, 3)`` (seeded; a gain at zero is lifted to
+    :data:`START_LOW` first), clipped to the bounds."""
+    floor = np.where(chunk.upper > chunk.lower, START_LOW, 0.0)
+    rng = np.random.default_rng([options.seed, round_ + 1])
+    spread = np.log(HOP_SPREAD)
+    factors = np.exp(rng.uniform(-spread, spread, size=(options.starts, 1, 3)))
+    return np.clip(np.maximum(chosen, floor)[None] * factors, chunk.lower, chunk.upper)
+
+
 def _hop(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, value: np.ndarray):
     """Rounds of basin hopping around ``chosen (P, 3)`` (reporting-grid objective ``value``)."""
     evaluations = 0
-    floor = np.where(chunk.upper > chunk.lower, START_LOW, 0.0)
     count = min(options.refine, options.starts)
     for round_ in range(options.hops):
-        rng = np.random.default_rng([options.seed, round_ + 1])
-        spread = np.log(HOP_SPREAD)
-        factors = np.exp(rng.uniform(-spread, spread, size=(options.starts, 1, 3)))
-        points = np.clip(np.maximum(chosen, floor)[None] * factors, chunk.lower, chunk.upper)
+        points = hop_points(chunk, options, chosen, round_)
         refined, decided, spent = _refine_best(chunk, points, count, options.iterations)
         evaluations += spent
         candidate, stable = _select(chunk, refined.transpose(1, 0, 2), decided.T)
