@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import jax.numpy as jnp
+import jax
 import numpy as np
 
 from .case import Case, TuneOptions, gain_scale
@@ -299,6 +299,12 @@ class GridBatch:
     grids: list[Grid]
 
 
+def _put(value, dtype=None) -> jax.Array:
+    """A host value as a device array by a plain transfer (``jnp.asarray`` of a list would
+    stage and compile a small program per element type and shape: seconds per process)."""
+    return jax.device_put(np.asarray(value, dtype=dtype))
+
+
 def _grid_batch(members: list[Member], scales: np.ndarray, role: str, key: tuple) -> GridBatch:
     grids = [getattr(m, role) for m in members]
     kind = members[0].kind
@@ -327,20 +333,20 @@ def _grid_batch(members: list[Member], scales: np.ndarray, role: str, key: tuple
     lanes = LaneArrays(
         plant=PlantArrays(
             *(
-                jnp.asarray(x)
+                _put(x)
                 for x in _pad_plant(
                     [(c.plant.a, c.plant.b, c.plant.c, c.plant.d) for c in cases], n_plant
                 )
             )
         ),
-        ideal=jnp.asarray(flags[:, 0]),
-        filtered=jnp.asarray(flags[:, 1]),
-        tf=jnp.asarray([c.tf if c.tf else 1.0 for c in cases]),
-        b=jnp.asarray([c.setpoint_weight for c in cases]),
-        c=jnp.asarray([c.derivative_weight for c in cases]),
-        h=jnp.asarray([g.dt for g in grids]),
-        delay_steps=jnp.asarray(delay_steps, dtype=jnp.int32),
-        period=jnp.asarray([c.sample_time or 0.0 for c in cases]),
+        ideal=_put(flags[:, 0]),
+        filtered=_put(flags[:, 1]),
+        tf=_put([c.tf if c.tf else 1.0 for c in cases]),
+        b=_put([c.setpoint_weight for c in cases]),
+        c=_put([c.derivative_weight for c in cases]),
+        h=_put([g.dt for g in grids]),
+        delay_steps=_put(delay_steps, dtype=np.int32),
+        period=_put([c.sample_time or 0.0 for c in cases]),
     )
     if use_freq:
         pairs = [_penalty_points(c) for c in cases]
@@ -351,20 +357,21 @@ def _grid_batch(members: list[Member], scales: np.ndarray, role: str, key: tuple
         plant_response = np.zeros((len(cases), 0), dtype=complex)
     arrays = GridArrays(
         lanes=lanes,
-        target=jnp.asarray(target),
-        weights=jnp.asarray(weights),
-        trapezoid=jnp.asarray(trapezoid),
-        quadratic=jnp.asarray([1.0 if c.criterion == "ise" else 0.0 for c in cases]),
-        load_weight=jnp.asarray([c.load_weight for c in cases]),
-        u_limit=jnp.asarray([c.u_max or 0.0 for c in cases]),
-        ms_max=jnp.asarray([c.ms_max or 0.0 for c in cases]),
-        mt_max=jnp.asarray([c.mt_max or 0.0 for c in cases]),
-        noise_max=jnp.asarray([c.noise_max or 0.0 for c in cases]),
-        penalty=jnp.asarray([PENALTY * c.horizon for c in cases]),
-        points=jnp.asarray(points),
-        plant_response=jnp.asarray(plant_response),
-        scale=jnp.asarray(scales),
-        model_index=jnp.asarray(index),
+        target=_put(target),
+        weights=_put(weights),
+        trapezoid=_put(trapezoid),
+        quadratic=_put([1.0 if c.criterion == "ise" else 0.0 for c in cases]),
+        load_weight=_put([c.load_weight for c in cases]),
+        u_limit=_put([c.u_max or 0.0 for c in cases]),
+        ms_max=_put([c.ms_max or 0.0 for c in cases]),
+        mt_max=_put([c.mt_max or 0.0 for c in cases]),
+        noise_max=_put([c.noise_max or 0.0 for c in cases]),
+        penalty=_put([PENALTY * c.horizon for c in cases]),
+        points=_put(points),
+        plant_response=_put(plant_response),
+        scale=_put(scales),
+        model_index=_put(index),
+        model_stride=_put(strides, dtype=float),
     )
     spec = KernelSpec(
         kind=kind,
@@ -376,6 +383,8 @@ def _grid_batch(members: list[Member], scales: np.ndarray, role: str, key: tuple
         use_u=use_u,
         use_freq=use_freq,
         use_noise=use_noise,
+        # the reporting grid's model points on the model grid (objective.linearise)
+        model_steps=index.shape[1] - 1 if role == "report" and kind == "lanes" else 0,
     )
     model_w, model_q = model_weights(arrays, spec, strides, -(-counts // strides))
     all_l1 = not (use_u or use_freq or use_noise) and not any(c.criterion == "ise" for c in cases)

@@ -228,7 +228,7 @@ def worker_state(names: tuple[str, ...] = ()) -> dict[str, Any]:
     compiled variants (one per chunk shape) of each of the tuner's jitted programs."""
     import jax
 
-    from . import objective
+    from . import gauss_newton, objective
 
     state: dict[str, Any] = {
         "pid": os.getpid(),
@@ -240,10 +240,18 @@ def worker_state(names: tuple[str, ...] = ()) -> dict[str, Any]:
     except RuntimeError as error:  # e.g. JAX_PLATFORMS=cuda on a worker without a GPU
         state["backend"] = f"error: {str(error).splitlines()[0]}"
         state["devices"] = []
+    programs = {
+        "objective": objective.objective,
+        "linearise": objective.linearise,
+        "linearise_step": gauss_newton.linearise_step,
+        "simulate_runs": objective.simulate_runs,
+    }
     state["programs"] = {
-        program: getattr(objective, program)._cache_size()
-        for program in ("objective", "linearise", "simulate_runs")
-        if hasattr(getattr(objective, program), "_cache_size")
+        name: program._cache_size()
+        for name, program in programs.items()
+        if hasattr(program, "_cache_size")
+        # linearise alone runs for robust problems only (the default path fuses it)
+        and (name != "linearise" or program._cache_size() > 0)
     }
     return state
 

@@ -16,6 +16,11 @@ rises): Newton steps with a backtracking line search on the smooth maximum ``tau
 exp(q_m/tau)``, whose curvature has the cross-member term ``(sum lambda g g' - g_bar g_bar') / tau``
 that makes ties solvable, with ``tau`` shrinking from 1e-2 to 1e-4 of the objective.
 
+For problems of one lane each (the default path) the step is computed inside the jitted call
+that simulates the points (:func:`linearise_step`: the same reweighted solves in ``jax.numpy``,
+one fused pass over the model rows each), so no residuals go back to the host between
+iterations; robust problems take the host step.
+
 :func:`projected_gauss_newton` iterates with backtracking, per problem, and never lets the
 objective rise. On the paper's plants it reaches the optimum in about 30 iterations where
 projected Adam needed hundreds and BFGS stalls at the L1 objective's kinks
@@ -25,17 +30,28 @@ projected Adam needed hundreds and BFGS stalls at the L1 objective's kinks
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from .objective import Linearisation
+from .objective import KernelSpec, Linearisation, linearise
 
-__all__ = ["Members", "aggregate", "gauss_newton_step", "projected_gauss_newton"]
+__all__ = [
+    "Members",
+    "aggregate",
+    "gauss_newton_step",
+    "linearise_step",
+    "projected_gauss_newton",
+]
 
 #: Floor on ``|r|`` in the reweighting of L1 rows (response units).
 IRLS_FLOOR = 1e-9
-#: Reweighted solves per step.
+#: Reweighted solves per step (the same on the host and in :func:`linearise_step`; 12 in the
+#: jitted step lowered the outer iterations 25 -> 13 but cost more than they saved here,
+#: ``benchmarks/README.md``).
 INNER_ITERATIONS = 4
 #: Levenberg damping (relative to the diagonal) of those solves.
 DAMPING = 1e-6
@@ -222,6 +238,82 @@ def gauss_newton_step(
                 step = np.where(members.maximum[:, None], worst, step)
             d = d + step
     return np.where(np.isfinite(d), d, -g)
+
+
+def _solve_device(hessian, gradient, free):
+    """:func:`_solve` in ``jax.numpy`` for ``hessian (K, 3, 3)``, ``gradient, free (K, 3)``."""
+    eye = jnp.eye(3)
+    diag = jnp.einsum("kii->ki", hessian)
+    scale = jnp.maximum(diag, 1e-12 * jnp.max(diag, axis=-1, keepdims=True) + 1e-300)
+    system = hessian + DAMPING * scale[..., :, None] * eye
+    system = free[..., :, None] * system * free[..., None, :] + (1 - free)[..., :, None] * eye
+    system = jnp.where(jnp.isfinite(system), system, 0.0) + 1e-300 * eye
+    rhs = free * jnp.where(jnp.isfinite(gradient), gradient, 0.0)
+    return -jnp.linalg.solve(system, rhs[..., None])[..., 0]
+
+
+def _device_step(lin: Linearisation, weights, quadratic, theta, lower, upper, inner: int):
+    """:func:`gauss_newton_step` for one group of single-lane problems, in ``jax.numpy``:
+    ``theta``, ``lower``, ``upper`` ``(K, 3)`` with ``K`` the flattened lanes of ``lin``."""
+    count = theta.shape[0]
+    # lane-major (K, n) rows, materialised once: XLA would otherwise recompute the residuals
+    # (a gather from the responses) inside every reweighted solve
+    e, jac = jax.lax.optimization_barrier(
+        (lin.r.reshape(-1, count).T, jnp.swapaxes(lin.jac.reshape(3, -1, count), 1, 2))
+    )
+    weights = weights.T
+    quadratic = None if quadratic is None else quadratic.T
+    g = lin.g.reshape(count, 3)
+    pinned = (lower >= upper) | ((theta <= lower) & (g > 0)) | ((theta >= upper) & (g < 0))
+    free = (~pinned).astype(theta.dtype)
+    floor = jnp.asarray(IRLS_FLOOR, e.dtype)
+
+    def body(_, d):
+        d_model = d.astype(e.dtype)
+        r = e + (jac[0] * d_model[:, :1] + jac[1] * d_model[:, 1:2] + jac[2] * d_model[:, 2:])
+        omega = weights / jnp.maximum(jnp.abs(r), floor)
+        if quadratic is not None:
+            omega = jnp.where(quadratic, 2.0 * weights, omega)
+        products = [omega * jac[i] * jac[j] for i, j in _PAIRS] + [
+            omega * jac[i] * r for i in range(3)
+        ]
+        sums = jnp.sum(jnp.stack(products), axis=-1).astype(theta.dtype)  # one pass: (9, K)
+        hessian = jnp.stack(
+            [
+                jnp.stack([sums[_PAIRS.index((min(i, j), max(i, j)))] for j in range(3)], -1)
+                for i in range(3)
+            ],
+            -2,
+        )
+        return d + _solve_device(hessian, sums[6:].T, free)
+
+    d = jax.lax.fori_loop(0, inner, body, jnp.zeros_like(theta))
+    return jnp.where(jnp.isfinite(d), d, -g)
+
+
+@partial(jax.jit, static_argnames=("spec", "inner"))
+def linearise_step(
+    arrays,
+    theta,
+    spec: KernelSpec,
+    weights,
+    quadratic,
+    lower,
+    upper,
+    inner: int = INNER_ITERATIONS,
+):
+    """The objective at theta ``(G, L, 3)`` and the Gauss-Newton step from there, in one
+    jitted call (no residuals leave the device): ``(f (G L,), step (G L, 3))``.
+
+    For a group whose problems are single lanes (``members=None`` in
+    :func:`gauss_newton_step`, which computes the same step on the host): ``weights`` and
+    ``quadratic`` (or ``None``: every row L1) are the model rows' ``(n, G L)``, ``lower`` and
+    ``upper`` the bounds ``(G L, 3)``.
+    """
+    lin = linearise(arrays, theta, spec)
+    flat = theta.reshape(-1, 3)
+    step = _device_step(lin, weights, quadratic, flat, lower, upper, inner)
+    return lin.f.reshape(-1), step
 
 
 def projected_gauss_newton(

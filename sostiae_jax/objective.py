@@ -24,7 +24,10 @@ paper's objective alone does. :func:`linearise` returns the objective and its fo
 gradient (the primal and three shifted points in one pass) with the residuals and their
 Jacobian on each lane's model samples (every ``stride``-th sample of *its own* grid, so that a
 lane's model does not depend on the other lanes of its batch), which
-:mod:`sostiae_jax.gauss_newton` turns into a step. Non-finite points get ``f = inf``;
+:mod:`sostiae_jax.gauss_newton` turns into a step. On the reporting grid of a loop without dead
+time the model's four points are simulated on the model samples alone (a grid of ``stride``
+times longer steps, exact for a step input) and only the primal on the full grid: the polish's
+linearisation costs about half the steps. Non-finite points get ``f = inf``;
 unstable trial points are clipped, never raised.
 """
 
@@ -73,7 +76,9 @@ class KernelSpec(NamedTuple):
     ``max_delay``: steps per period and the longest dead time in periods (sampled kernel);
     ``use_load``, ``use_u``, ``use_freq``, ``use_noise``: which optional blocks exist;
     ``reference``: simulate loops without dead time by the reference kernel (differentiable by
-    ``jax.grad``) instead of the batch-last one.
+    ``jax.grad``) instead of the batch-last one; ``model_steps``: if not 0, :func:`linearise`
+    simulates the Gauss-Newton model's points on a grid of that many steps of ``stride`` grid
+    steps each (see :func:`linearise`).
     """
 
     kind: str
@@ -86,6 +91,7 @@ class KernelSpec(NamedTuple):
     use_freq: bool = False
     use_noise: bool = False
     reference: bool = False
+    model_steps: int = 0
 
 
 class GridArrays(NamedTuple):
@@ -98,7 +104,7 @@ class GridArrays(NamedTuple):
     ``(L, K)``: ``jw`` (continuous) or ``e^{jwh}`` (sampled) on the penalty frequencies,
     ``plant_response`` ``(L, K)`` the plant's frequency response there (dead time included);
     ``scale`` ``(L, 3)``: gains = theta * scale; ``model_index`` ``(L, n)``: the samples of the
-    time blocks that the Gauss-Newton model keeps.
+    time blocks that the Gauss-Newton model keeps, every ``model_stride`` ``(L,)``-th.
     """
 
     lanes: LaneArrays
@@ -116,6 +122,7 @@ class GridArrays(NamedTuple):
     plant_response: jax.Array
     scale: jax.Array
     model_index: jax.Array
+    model_stride: jax.Array
 
 
 def _tile(tree, count: int):
@@ -212,24 +219,25 @@ def _blocks(arrays: GridArrays, theta, spec: KernelSpec):
     return blocks, ok
 
 
-def block_weights(arrays: GridArrays, spec: KernelSpec):
-    """``{name: (weights (n, L), quadratic (n, L))}`` for the blocks of :func:`_blocks`."""
+def block_weights(arrays: GridArrays, spec: KernelSpec, xp=jnp):
+    """``{name: (weights (n, L), quadratic (n, L))}`` for the blocks of :func:`_blocks`
+    (``xp=numpy`` for host arrays)."""
     trapezoid = arrays.trapezoid.T
     items = {
         "criterion": (
             arrays.weights.T,
-            jnp.broadcast_to(arrays.quadratic[None] > 0, trapezoid.shape),
+            xp.broadcast_to(arrays.quadratic[None] > 0, trapezoid.shape),
         )
     }
     if spec.use_load:
-        items["load"] = (arrays.load_weight[None] * trapezoid, jnp.zeros(trapezoid.shape, bool))
+        items["load"] = (arrays.load_weight[None] * trapezoid, xp.zeros(trapezoid.shape, bool))
     if spec.use_u:
-        items["u"] = (arrays.penalty[None] * trapezoid, jnp.ones(trapezoid.shape, bool))
+        items["u"] = (arrays.penalty[None] * trapezoid, xp.ones(trapezoid.shape, bool))
     if spec.use_freq:
         shape = (2 * arrays.points.shape[1], arrays.penalty.shape[0])
-        items["frequency"] = (jnp.broadcast_to(arrays.penalty[None], shape), jnp.ones(shape, bool))
+        items["frequency"] = (xp.broadcast_to(arrays.penalty[None], shape), xp.ones(shape, bool))
     if spec.use_noise:
-        items["noise"] = (arrays.penalty[None], jnp.ones((1, arrays.penalty.shape[0]), bool))
+        items["noise"] = (arrays.penalty[None], xp.ones((1, arrays.penalty.shape[0]), bool))
     return items
 
 
@@ -273,34 +281,70 @@ class Linearisation(NamedTuple):
     jac: jax.Array
 
 
+def _model_grid(arrays: GridArrays, spec: KernelSpec) -> tuple[GridArrays, KernelSpec]:
+    """The batch on its model grid: each lane's step ``model_stride`` times longer, so that
+    sample ``i`` falls on model sample ``i stride`` of the reporting grid (exact: the loop's
+    zero-order-hold recursion is exact for a step at any step length); targets and weights
+    are those samples' (weights times the stride, zero past a lane's last model sample)."""
+    index = arrays.model_index
+    valid = (jnp.arange(index.shape[1])[None, :] == 0) | (index > 0)
+    scale = jnp.where(valid, arrays.model_stride[:, None], 0.0)
+
+    def at_samples(rows):
+        return jnp.take_along_axis(rows, index, axis=1)
+
+    lanes = arrays.lanes._replace(h=arrays.lanes.h * arrays.model_stride)
+    model = arrays._replace(
+        lanes=lanes,
+        target=at_samples(arrays.target),
+        weights=at_samples(arrays.weights) * scale,
+        trapezoid=at_samples(arrays.trapezoid) * scale,
+    )
+    return model, spec._replace(n_steps=spec.model_steps, model_steps=0)
+
+
 @partial(jax.jit, static_argnames=("spec",))
 def linearise(arrays: GridArrays, theta, spec: KernelSpec):
     """The objective at theta ``(G, L, 3)`` with what a Gauss-Newton step needs.
 
     The Jacobian comes from forward differences (the primal and three shifted points in one
-    pass). Time blocks enter the model on the samples ``model_index`` (the model may be coarse;
-    ``f`` and its forward-difference gradient ``g`` are exact).
+    pass). Time blocks enter the model on the samples ``model_index``: the model may be
+    coarse, ``f`` is exact. With ``spec.model_steps`` (the reporting grid of loops without
+    dead time) the four points of the model are simulated on the model grid itself
+    (:func:`_model_grid`, a fraction of the steps) and the primal once more on the full grid
+    for ``f``, and ``g`` is the forward-difference gradient of the model's objective; else
+    ``g`` is that of ``f`` and the model's rows are taken from the full responses.
     """
     groups, count = theta.shape[:2]
     step = FD_STEP * jnp.maximum(1.0, jnp.abs(theta))
     eye = jnp.eye(3, dtype=theta.dtype)
     points = jnp.concatenate([theta] + [theta + step * eye[i] for i in range(3)])
-    blocks, ok = _blocks(arrays, points, spec)
-    values = _total(blocks, block_weights(arrays, spec), ok).reshape(4, groups, count)
-    f = values[0]
     inv_step = 1.0 / jnp.moveaxis(step, -1, 0)  # (3, G, L)
-    grads = jnp.stack([(values[i + 1] - f) * inv_step[i] for i in range(3)], -1)
-    index = arrays.model_index.T[:, None, :]  # (n, 1, L), the same for every point
+    if spec.model_steps:
+        primal, primal_ok = _blocks(arrays, theta, spec)
+        f = _total(primal, block_weights(arrays, spec), primal_ok)
+        model_arrays, model_spec = _model_grid(arrays, spec)
+        blocks, ok = _blocks(model_arrays, points, model_spec)
+        values = _total(blocks, block_weights(model_arrays, model_spec), ok)
+        values = values.reshape(4, groups, count)
+        grads = jnp.stack([(values[i + 1] - values[0]) * inv_step[i] for i in range(3)], -1)
+        residual = jnp.concatenate(list(blocks.values())).reshape(-1, 4, groups, count)
+    else:
+        blocks, ok = _blocks(arrays, points, spec)
+        values = _total(blocks, block_weights(arrays, spec), ok).reshape(4, groups, count)
+        f = values[0]
+        grads = jnp.stack([(values[i + 1] - f) * inv_step[i] for i in range(3)], -1)
+        index = arrays.model_index.T[:, None, :]  # (n, 1, L), the same for every point
 
-    def model(name):
-        block = blocks[name]
-        if name not in TIME_BLOCKS:
-            return block
-        return jnp.take_along_axis(
-            block, jnp.broadcast_to(index, index.shape[:1] + block.shape[1:]), axis=0
-        )
+        def model(name):
+            block = blocks[name]
+            if name not in TIME_BLOCKS:
+                return block
+            return jnp.take_along_axis(
+                block, jnp.broadcast_to(index, index.shape[:1] + block.shape[1:]), axis=0
+            )
 
-    residual = jnp.concatenate([model(name) for name in blocks]).reshape(-1, 4, groups, count)
+        residual = jnp.concatenate([model(name) for name in blocks]).reshape(-1, 4, groups, count)
     r0 = residual[:, 0]
     jac = jnp.stack([(residual[:, i + 1] - r0) * inv_step[i] for i in range(3)])
     bad = ~jnp.isfinite(f) | ~jnp.all(jnp.isfinite(grads), axis=-1)
@@ -325,10 +369,11 @@ def model_samples(counts, samples: int) -> tuple[np.ndarray, np.ndarray]:
 def model_weights(arrays: GridArrays, spec: KernelSpec, strides: np.ndarray, lengths: np.ndarray):
     """``(weights (n, L), quadratic (n, L))`` on the model rows of :func:`linearise` (NumPy):
     the time blocks' weights at each lane's model samples, scaled by its stride."""
-    index = np.asarray(arrays.model_index)  # (L, n)
+    arrays = jax.tree_util.tree_map(np.asarray, arrays)
+    index = arrays.model_index  # (L, n)
     valid = np.arange(index.shape[1])[None, :] < np.asarray(lengths)[:, None]
     weights, quadratic = [], []
-    for name, (w, q) in block_weights(arrays, spec).items():
+    for name, (w, q) in block_weights(arrays, spec, xp=np).items():
         w, q = np.asarray(w), np.asarray(q)
         if name in TIME_BLOCKS:
             lanes = np.arange(index.shape[0])[:, None]

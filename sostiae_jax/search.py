@@ -34,7 +34,7 @@ import numpy as np
 
 from .batching import Chunk, Group
 from .case import TuneOptions
-from .gauss_newton import aggregate, gauss_newton_step, projected_gauss_newton
+from .gauss_newton import aggregate, gauss_newton_step, linearise_step, projected_gauss_newton
 from .interrupt import check
 from .objective import linearise, objective
 from .stability import loop_batch, stability_margin
@@ -96,13 +96,14 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
 
 
-#: Converged lanes are left out of the evaluations once the active ones fit in a quarter of
-#: those evaluated (a ladder of batch sizes: all, 1/4, 1/16, 1/64, at least 64), so that a few
-#: slow lanes do not cost the whole batch (the polish's tail: 10 of 256 lanes still active
-#: after 55 iterations, measured on the paper's plants, benchmarks/README.md). Batches of 64
-#: lanes or fewer are never compacted: each size is one more compiled program (about 1 s),
-#: and the 264-case grid ran as fast with a floor of 64 as with 8 (5.5 s vs 5.75 s warm).
-COMPACTION = 4
+#: Converged lanes are left out of the evaluations once the active ones fit in half of those
+#: evaluated (a ladder of batch sizes: all, 1/2, 1/4, 1/8, at least 64), so that a few slow
+#: lanes do not cost the whole batch (the polish's tail: 10 of 256 lanes still active after 55
+#: iterations, measured on the paper's plants, benchmarks/README.md). Batches of 64 lanes or
+#: fewer are never compacted: each size is one more compiled program (about 1 s); the 264-case
+#: grid ran as fast with a floor of 64 as with 8 (5.5 s vs 5.75 s warm), and halves instead of
+#: quarters took its second call from 4.7-5.2 s to 3.8-4.2 s (2026-12-15).
+COMPACTION = 2
 MIN_COMPACT = 64
 
 
@@ -111,11 +112,15 @@ class _Compacted:
 
     def __init__(self, batch, lanes: np.ndarray, size: int):
         self.lanes = lanes  # flattened (point, problem) lanes, padded by repeating the first
-        problems = jnp.asarray(lanes % size)
-        self.arrays = jax.tree_util.tree_map(lambda leaf: leaf[problems], batch.arrays)
+        problems = lanes % size  # gathered on the host: an eager gather compiles per leaf
+        self.arrays = jax.tree_util.tree_map(
+            lambda leaf: jax.device_put(np.asarray(leaf)[problems]), batch.arrays
+        )
         index = lanes % size
         self.weights = batch.weights[:, index]
         self.quadratic = None if batch.quadratic is None else batch.quadratic[:, index]
+        self.device_weights = jnp.asarray(self.weights)
+        self.device_quadratic = None if self.quadratic is None else jnp.asarray(self.quadratic)
 
 
 def refine(
@@ -147,8 +152,24 @@ def refine(
     ladder = [size for size in ladder if size < total]
     compacted: list[_Compacted] = []
 
+    if members is None:  # single-lane problems of one group: the step is computed on device
+        device_weights = jnp.asarray(tiled[0][0])
+        device_quadratic = None if tiled[0][1] is None else jnp.asarray(tiled[0][1])
+
     def evaluate_all(flat: np.ndarray):
         current = flat.reshape(points, chunk.size, 3)
+        if members is None:
+            batch = chunk.groups[0].batch(role)
+            f, step = linearise_step(
+                batch.arrays,
+                jnp.asarray(current),
+                batch.spec,
+                device_weights,
+                device_quadratic,
+                lower,
+                upper,
+            )
+            return np.asarray(f), np.asarray(step)
         models = []
         for group, (weights, quadratic) in zip(chunk.groups, tiled, strict=True):
             batch = group.batch(role)
@@ -172,17 +193,19 @@ def refine(
             compacted.append(_Compacted(chunk.groups[0].batch(role), lanes, chunk.size))
         part = compacted[-1]
         batch = chunk.groups[0].batch(role)
-        lin = linearise(part.arrays, jnp.asarray(flat[part.lanes][None]), batch.spec)
-        step_part = gauss_newton_step(
-            [(lin, part.weights, part.quadratic)],
-            flat[part.lanes],
+        f_part, step_part = linearise_step(
+            part.arrays,
+            jnp.asarray(flat[part.lanes][None]),
+            batch.spec,
+            part.device_weights,
+            part.device_quadratic,
             lower[part.lanes],
             upper[part.lanes],
         )
         f = np.full(total, np.inf)
         step = np.zeros_like(flat)
-        f[part.lanes] = np.asarray(lin.f).reshape(-1)
-        step[part.lanes] = step_part
+        f[part.lanes] = np.asarray(f_part)
+        step[part.lanes] = np.asarray(step_part)
         return f, step
 
     flat, f, evaluations = projected_gauss_newton(

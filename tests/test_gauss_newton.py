@@ -163,3 +163,36 @@ def test_projected_gauss_newton_never_rises_and_respects_bounds():
     best = np.minimum.accumulate(np.array(history), axis=0)
     assert np.all(f <= best[-1] + 1e-15)
     assert evaluations < 60  # converged problems stop the loop
+
+
+def test_the_jitted_step_is_the_host_step():
+    """``linearise_step``'s step (``_device_step``, jax.numpy) against ``gauss_newton_step``
+    (NumPy) on L1 rows with gains held on bounds and on L2 rows."""
+    import jax.numpy as jnp
+
+    from sostiae_jax.gauss_newton import _device_step
+
+    d_true = np.array([[0.3, -0.2, 0.5], [1.0, 2.0, -1.0], [0.0, 0.1, 0.0], [-0.4, 0.4, 0.2]])
+    lin, weights = _linear_problem(d_true)
+    lower, upper = np.zeros((4, 3)), np.full((4, 3), 10.0)
+    upper[2, 2] = 0.0
+    theta = np.zeros((4, 3))
+    host = gauss_newton_step([(lin, weights, None)], theta, lower, upper)
+    device_lin = Linearisation(*(jnp.asarray(x) for x in lin))
+    device = _device_step(
+        device_lin, jnp.asarray(weights), None, jnp.asarray(theta), lower, upper, 4
+    )
+    np.testing.assert_allclose(np.asarray(device), host, rtol=1e-9, atol=1e-12)
+    quadratic = np.zeros(weights.shape, bool)
+    quadratic[::3] = True
+    host = gauss_newton_step([(lin, weights, quadratic)], theta, lower - 5, upper)
+    device = _device_step(
+        device_lin,
+        jnp.asarray(weights),
+        jnp.asarray(quadratic),
+        jnp.asarray(theta),
+        lower - 5,
+        upper,
+        4,
+    )
+    np.testing.assert_allclose(np.asarray(device), host, rtol=1e-9, atol=1e-12)

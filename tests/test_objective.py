@@ -165,3 +165,55 @@ def test_linearise_gives_the_objective_its_gradient_and_the_model_residuals(name
         y_up, _, _ = python_control_runs(case, (theta + step * e) * item.scale, t)
         y_down, _, _ = python_control_runs(case, (theta - step * e) * item.scale, t)
         np.testing.assert_allclose(jacobian[i], -(y_up - y_down) / (2 * step), atol=1e-4)
+
+
+def test_the_reporting_grids_model_points_run_on_the_model_grid():
+    """A 50 s horizon keeps every 4th of its 5001 samples in the Gauss-Newton model; those
+    points are simulated on a grid of 4x longer steps (exact for a step: zero-order hold),
+    which must give what the full grid gives at those samples, and ``f`` stays exact."""
+    import jax.numpy as jnp
+
+    from sostiae_jax.batching import Problem, make_chunk, prepare
+    from sostiae_jax.objective import linearise
+
+    case = sj.make_case("1/(s+1)^3", 10.0, PO, "PID")
+    item = prepare(Problem((case,)), sj.TuneOptions())
+    batch = make_chunk([item], 1).groups[0].report
+    assert batch.spec.model_steps > 0 and float(batch.arrays.model_stride[0]) == 4.0
+    theta = jnp.asarray(np.array([0.9, 0.5, 0.3])[None, None])
+    coarse = linearise(batch.arrays, theta, batch.spec)
+    full = linearise(batch.arrays, theta, batch.spec._replace(model_steps=0))
+    assert float(coarse.f[0, 0]) == pytest.approx(float(full.f[0, 0]), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(coarse.r), np.asarray(full.r), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(coarse.jac), np.asarray(full.jac), atol=1e-4)
+    # g: the model's forward-difference gradient (every 4th sample, weights x 4)
+    np.testing.assert_allclose(np.asarray(coarse.g), np.asarray(full.g), rtol=0.05, atol=1e-4)
+
+
+def test_linearise_step_is_linearise_then_the_host_step():
+    """The fused program (objective, linearisation and step in one jitted call) gives the
+    objective of :func:`linearise` and the step :func:`gauss_newton_step` makes of it."""
+    import jax.numpy as jnp
+
+    from sostiae_jax.batching import Problem, make_chunk, prepare
+    from sostiae_jax.gauss_newton import gauss_newton_step, linearise_step
+    from sostiae_jax.objective import linearise
+
+    case = sj.make_case("1/(s+1)^3", 10.0, PO, "PID")
+    item = prepare(Problem((case,)), sj.TuneOptions())
+    batch = make_chunk([item], 1).groups[0].report
+    theta = np.array([[0.9, 0.5, 0.0]])
+    lower, upper = item.lower[None], item.upper[None]
+    lin = linearise(batch.arrays, jnp.asarray(theta[None]), batch.spec)
+    host = gauss_newton_step([(lin, batch.weights, batch.quadratic)], theta, lower, upper)
+    f, step = linearise_step(
+        batch.arrays,
+        jnp.asarray(theta[None]),
+        batch.spec,
+        jnp.asarray(batch.weights),
+        None,
+        lower,
+        upper,
+    )
+    assert float(f[0]) == float(lin.f[0, 0])
+    np.testing.assert_allclose(np.asarray(step), host, rtol=1e-4, atol=1e-9)
