@@ -96,14 +96,16 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
 
 
-#: Converged lanes are left out of the evaluations once the active ones fit in half of those
-#: evaluated (a ladder of batch sizes: all, 1/2, 1/4, 1/8, at least 64), so that a few slow
-#: lanes do not cost the whole batch (the polish's tail: 10 of 256 lanes still active after 55
-#: iterations, measured on the paper's plants, benchmarks/README.md). Batches of 64 lanes or
-#: fewer are never compacted: each size is one more compiled program (about 1 s); the 264-case
-#: grid ran as fast with a floor of 64 as with 8 (5.5 s vs 5.75 s warm), and halves instead of
-#: quarters took its second call from 4.7-5.2 s to 3.8-4.2 s (2026-12-15).
-COMPACTION = 2
+#: Converged lanes are left out of the evaluations once the active ones fit in a quarter of
+#: those evaluated (a ladder of batch sizes: all, 1/4, 1/16, 1/64, at least 64), so that a few
+#: slow lanes do not cost the whole batch (the polish's tail: 10 of 256 lanes still active
+#: after 55 iterations, measured on the paper's plants, benchmarks/README.md). Batches of 64
+#: lanes or fewer are never compacted: each size is one more compiled program (about 1 s),
+#: and the 264-case grid ran as fast with a floor of 64 as with 8 (5.5 s vs 5.75 s warm).
+#: Halves instead of quarters took that grid's second call from 4.7-5.2 s to 3.8-4.2 s but
+#: compile one more program per chunk shape (2-3 s each): more than they save in a fresh
+#: process and in sweeps over many horizons (2026-12-15, ``benchmarks/README.md``).
+COMPACTION = 4
 MIN_COMPACT = 64
 
 
