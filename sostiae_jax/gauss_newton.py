@@ -122,15 +122,17 @@ def _lane_model(e, jac, weights, quadratic, d_lane):
     return hessian, gradient, value.astype(np.float64)
 
 
-def _solve(hessian, gradient, free):
-    eye = np.eye(3)
-    diag = np.einsum("...ii->...i", hessian)
-    scale = np.maximum(diag, 1e-12 * diag.max(axis=-1, keepdims=True) + 1e-300)
+def _solve(hessian, gradient, free, xp=np):
+    """The damped Newton step ``-H^-1 g`` per lane with held gains ``free = 0`` (``xp``:
+    NumPy on the host, ``jax.numpy`` in :func:`linearise_step`)."""
+    eye = xp.eye(3)
+    diag = xp.einsum("...ii->...i", hessian)
+    scale = xp.maximum(diag, 1e-12 * diag.max(axis=-1, keepdims=True) + 1e-300)
     system = hessian + DAMPING * scale[..., :, None] * eye
     system = free[..., :, None] * system * free[..., None, :] + (1 - free)[..., :, None] * eye
-    system = np.where(np.isfinite(system), system, 0.0) + 1e-300 * eye
-    rhs = free * np.where(np.isfinite(gradient), gradient, 0.0)
-    return -np.linalg.solve(system, rhs[..., None])[..., 0]
+    system = xp.where(xp.isfinite(system), system, 0.0) + 1e-300 * eye
+    rhs = free * xp.where(xp.isfinite(gradient), gradient, 0.0)
+    return -xp.linalg.solve(system, rhs[..., None])[..., 0]
 
 
 def _smooth_max(q, tau):
@@ -240,18 +242,6 @@ def gauss_newton_step(
     return np.where(np.isfinite(d), d, -g)
 
 
-def _solve_device(hessian, gradient, free):
-    """:func:`_solve` in ``jax.numpy`` for ``hessian (K, 3, 3)``, ``gradient, free (K, 3)``."""
-    eye = jnp.eye(3)
-    diag = jnp.einsum("kii->ki", hessian)
-    scale = jnp.maximum(diag, 1e-12 * jnp.max(diag, axis=-1, keepdims=True) + 1e-300)
-    system = hessian + DAMPING * scale[..., :, None] * eye
-    system = free[..., :, None] * system * free[..., None, :] + (1 - free)[..., :, None] * eye
-    system = jnp.where(jnp.isfinite(system), system, 0.0) + 1e-300 * eye
-    rhs = free * jnp.where(jnp.isfinite(gradient), gradient, 0.0)
-    return -jnp.linalg.solve(system, rhs[..., None])[..., 0]
-
-
 def _device_step(lin: Linearisation, weights, quadratic, theta, lower, upper, inner: int):
     """:func:`gauss_newton_step` for one group of single-lane problems, in ``jax.numpy``:
     ``theta``, ``lower``, ``upper`` ``(K, 3)`` with ``K`` the flattened lanes of ``lin``."""
@@ -285,7 +275,7 @@ def _device_step(lin: Linearisation, weights, quadratic, theta, lower, upper, in
             ],
             -2,
         )
-        return d + _solve_device(hessian, sums[6:].T, free)
+        return d + _solve(hessian, sums[6:].T, free, xp=jnp)
 
     d = jax.lax.fori_loop(0, inner, body, jnp.zeros_like(theta))
     return jnp.where(jnp.isfinite(d), d, -g)
