@@ -2,14 +2,20 @@
 
     git worktree add /tmp/sostiae-0.1 0aedb44          # the last commit before the redesign
     python benchmarks/versions.py /tmp/sostiae-0.1 .   # each checkout in its own fresh process
+    python benchmarks/versions.py --cases 2048 --once /tmp/ref . /tmp/ref .
+    python benchmarks/versions.py --cache /tmp/caches /tmp/ref . /tmp/ref .
 
-For each checkout: set (a) of throughput.py (264 cases, PID, the default options), the first
-call in a fresh process (compiles included, no persistent cache) and the second (warm), and the
-sum of the objectives. Uses only ``make_case`` and ``tune_cases``, which both versions have.
+For each checkout: set (a) of throughput.py (264 cases, PID, the default options; ``--cases N``
+repeats it to N cases), the first call in a fresh process (compiles included) and the second
+(warm; ``--once``: no second call), and the sum of the objectives. No persistent compile cache,
+unless ``--cache DIR``: each checkout then keeps its own in ``DIR/<n>`` (n its position in the
+list's distinct checkouts), so a checkout's second run in the list meets a warm cache. Uses only
+``make_case`` and ``tune_cases``, which every version has.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -17,26 +23,46 @@ import sys
 
 CHILD = r"""
 import json, os, sys, time
-os.environ["SOSTIAE_JAX_CACHE_DIR"] = ""
+os.environ["SOSTIAE_JAX_CACHE_DIR"] = sys.argv[2]
 sys.path.insert(0, sys.argv[1])
 import sostiae_jax as sj
 plants = [([1.0], [1.0, 1.0]), ([1.0], [1.0, 2.0, 1.0]), ([1.0], [1.0, 3.0, 3.0, 1.0])]
 ts = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 7.0, 10.0)
 po = (0.5, 1.0, 2.0, 3.0, 5.0, 7.0, 10.0, 12.0, 15.0, 20.0, 25.0)
 cases = [sj.make_case(p, t, o, "PID") for p in plants for t in ts for o in po]
-t0 = time.perf_counter(); sj.tune_cases(cases); first = time.perf_counter() - t0
-t0 = time.perf_counter(); r = sj.tune_cases(cases); second = time.perf_counter() - t0
+count = int(sys.argv[3]); cases = (cases * (count // len(cases) + 1))[:count]
+t0 = time.perf_counter(); r = sj.tune_cases(cases); first = time.perf_counter() - t0
+second = float("nan")
+if sys.argv[4] == "twice":
+    t0 = time.perf_counter(); r = sj.tune_cases(cases); second = time.perf_counter() - t0
 print(json.dumps({"checkout": sys.argv[1], "module": sj.__file__, "first_s": first,
                   "second_s": second, "sum_objective": float(sum(x.objective for x in r))}))
 """
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkouts", nargs="*", default=["."])
+    parser.add_argument("--cases", type=int, default=264, help="cases of set (a), repeated")
+    parser.add_argument("--once", action="store_true", help="only the first call")
+    parser.add_argument("--cache", default="", help="a persistent compile cache per checkout")
+    args = parser.parse_args()
     rows = []
-    for checkout in sys.argv[1:] or ["."]:
+    distinct = list(dict.fromkeys(os.path.abspath(c) for c in args.checkouts))
+    for checkout in args.checkouts:
+        path = os.path.abspath(checkout)
+        cache = os.path.join(args.cache, str(distinct.index(path))) if args.cache else ""
         env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
         run = subprocess.run(
-            [sys.executable, "-c", CHILD, os.path.abspath(checkout)],
+            [
+                sys.executable,
+                "-c",
+                CHILD,
+                path,
+                cache,
+                str(args.cases),
+                "once" if args.once else "twice",
+            ],
             capture_output=True,
             text=True,
             check=True,
@@ -45,6 +71,7 @@ def main() -> None:
         )
         rows.append(json.loads(run.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), flush=True)
+    print(f"\n{args.cases} cases" + (f", persistent caches in {args.cache}" if args.cache else ""))
     print("\n| checkout | first call s | second call s | sum of objectives |\n|---|---|---|---|")
     for row in rows:
         print(
