@@ -327,13 +327,11 @@ def linearise(arrays: GridArrays, theta, spec: KernelSpec):
         blocks, ok = _blocks(model_arrays, points, model_spec)
         values = _total(blocks, block_weights(model_arrays, model_spec), ok)
         values = values.reshape(4, groups, count)
-        grads = jnp.stack([(values[i + 1] - values[0]) * inv_step[i] for i in range(3)], -1)
         residual = jnp.concatenate(list(blocks.values())).reshape(-1, 4, groups, count)
     else:
         blocks, ok = _blocks(arrays, points, spec)
         values = _total(blocks, block_weights(arrays, spec), ok).reshape(4, groups, count)
         f = values[0]
-        grads = jnp.stack([(values[i + 1] - f) * inv_step[i] for i in range(3)], -1)
         index = arrays.model_index.T[:, None, :]  # (n, 1, L), the same for every point
 
         def model(name):
@@ -345,6 +343,7 @@ def linearise(arrays: GridArrays, theta, spec: KernelSpec):
             )
 
         residual = jnp.concatenate([model(name) for name in blocks]).reshape(-1, 4, groups, count)
+    grads = jnp.stack([(values[i + 1] - values[0]) * inv_step[i] for i in range(3)], -1)
     r0 = residual[:, 0]
     jac = jnp.stack([(residual[:, i + 1] - r0) * inv_step[i] for i in range(3)])
     bad = ~jnp.isfinite(f) | ~jnp.all(jnp.isfinite(grads), axis=-1)

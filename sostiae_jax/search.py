@@ -118,11 +118,10 @@ class _Compacted:
         self.arrays = jax.tree_util.tree_map(
             lambda leaf: jax.device_put(np.asarray(leaf)[problems]), batch.arrays
         )
-        index = lanes % size
-        self.weights = batch.weights[:, index]
-        self.quadratic = None if batch.quadratic is None else batch.quadratic[:, index]
-        self.device_weights = jnp.asarray(self.weights)
-        self.device_quadratic = None if self.quadratic is None else jnp.asarray(self.quadratic)
+        self.weights = jax.device_put(batch.weights[:, problems])
+        self.quadratic = (
+            None if batch.quadratic is None else jax.device_put(batch.quadratic[:, problems])
+        )
 
 
 def refine(
@@ -199,8 +198,8 @@ def refine(
             part.arrays,
             jnp.asarray(flat[part.lanes][None]),
             batch.spec,
-            part.device_weights,
-            part.device_quadratic,
+            part.weights,
+            part.quadratic,
             lower[part.lanes],
             upper[part.lanes],
         )
