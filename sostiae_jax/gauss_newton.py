@@ -1,4 +1,4 @@
-"""A batched projected Gauss-Newton method for sums of weighted L1 and L2 residuals (NumPy).
+"""A batched projected Gauss-Newton method for sums of weighted L1 and L2 residuals.
 
 The objective of one lane is ``f = sum_i w_i |r_i|^p_i`` (``p_i`` 1 or 2, see
 :mod:`sostiae_jax.objective`); around the current point ``r(d) = r + J d``. A step minimises that
@@ -17,9 +17,22 @@ exp(q_m/tau)``, whose curvature has the cross-member term ``(sum lambda g g' - g
 that makes ties solvable, with ``tau`` shrinking from 1e-2 to 1e-4 of the objective.
 
 For problems of one lane each (the default path) the step is computed inside the jitted call
-that simulates the points (:func:`linearise_step`: the same reweighted solves in ``jax.numpy``,
-one fused pass over the model rows each), so no residuals go back to the host between
-iterations; robust problems take the host step.
+that simulates the points (:func:`linearise_step`), so no residuals go back to the host between
+iterations. In the polish (``newton=True``) it is a Newton step rather than IRLS: the IRLS
+majoriser ``J' Omega J`` is
+about ``log n`` times the linearised objective's curvature along the directions that move a sign
+change of the residual, so IRLS steps fall short and the outer iterations converge linearly
+(the polish ran into its 60-iteration cap on the 264-case grid). The trapezoid sum of ``|r|`` is
+piecewise linear in the step and has no curvature to use; the integral of ``|r|`` over straight
+lines between the samples (:func:`segment_model`) has, ``2 h q q' / |u - v|^3`` on each segment
+where ``r`` changes sign, and is smooth. Each of the ``inner`` passes takes the Newton direction
+of that interpolated model (plus :data:`MAJORISER_SHARE` of the majoriser, for directions that
+move no sign change), picks the best of :data:`MODEL_ALPHAS` along it on the trapezoid model
+itself, and keeps the IRLS step instead where that is lower: the linearised objective never
+rises. L2 rows enter with their exact curvature (Gauss-Newton). The refinement from the
+screened starts keeps the IRLS step: its shorter steps stay in the basin they start in (with
+Newton steps a load-weighted case on 1/(s+1)^3 left its basin for one at the gain cap, 4 %
+higher). Robust problems take the host step (IRLS, above).
 
 :func:`projected_gauss_newton` iterates with backtracking, per problem, and never lets the
 objective rise. On the paper's plants it reaches the optimum in about 30 iterations where
@@ -37,13 +50,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .objective import KernelSpec, Linearisation, linearise
+from .objective import TIME_BLOCKS, KernelSpec, Linearisation, block_names, linearise
 
 __all__ = [
     "Members",
     "aggregate",
     "gauss_newton_step",
     "linearise_step",
+    "model_chain",
+    "segment_model",
     "projected_gauss_newton",
 ]
 
@@ -62,6 +77,12 @@ TAU_END = 1e-4
 TAU_STEPS = 5
 NEWTON_STEPS = 3
 _ALPHAS = 0.5 ** np.arange(12)
+#: The Newton model of :func:`linearise_step` adds this share of the IRLS majoriser to the
+#: interpolated curvature, so that a direction that moves no sign change is still determined
+#: (3e-3: 1e-3 to 1e-2 gave the same objectives on the 264-case grid, ``benchmarks/README.md``).
+MAJORISER_SHARE = 3e-3
+#: Step lengths tried along the Newton direction on the linearised model (0: stay).
+MODEL_ALPHAS = (0.0,) + tuple(2.0**-k for k in range(-2, 8))
 _PAIRS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
 
@@ -242,12 +263,60 @@ def gauss_newton_step(
     return np.where(np.isfinite(d), d, -g)
 
 
-def _device_step(lin: Linearisation, weights, quadratic, theta, lower, upper, inner: int):
-    """:func:`gauss_newton_step` for one group of single-lane problems, in ``jax.numpy``:
-    ``theta``, ``lower``, ``upper`` ``(K, 3)`` with ``K`` the flattened lanes of ``lin``."""
+def segment_model(r, jac, weights, chain):
+    """The integral of ``|r|`` over the straight line between consecutive rows, on the segments
+    where ``r`` changes sign: the curvature the trapezoid sum of ``|r|`` lacks.
+
+    ``r (K, n)`` residuals and ``jac (3, K, n)`` their derivatives along the rows (time samples,
+    lane-major), ``weights (K, n)`` the rows' (trapezoid) weights and ``chain (K, n-1)`` whether
+    rows ``i`` and ``i+1`` are consecutive samples of one L1 block. On a segment with ``u = r_i``
+    and ``v = r_{i+1}`` of opposite signs and weight ``h`` (the mean of the two rows'), the
+    integral is ``phi = h (u^2 + v^2) / (2 |u - v|)``, smooth in ``d`` (the trapezoid sum gives
+    ``h (|u| + |v|) / 2``, piecewise linear). Returns ``(hessian (6, K), correction (K, n))``:
+    the six distinct entries of ``sum phi''`` (in :data:`_PAIRS` order; ``phi'' = 2 h q q' /
+    |u - v|^3`` with ``q = v J_i - u J_{i+1}``) and per row the coefficient that turns the
+    trapezoid gradient ``sum w sign(r) J`` into that of the interpolated sum.
+    """
+    u, v = r[:, :-1], r[:, 1:]
+    cross = chain & (u * v < 0)
+    gap = jnp.where(cross, jnp.abs(u - v), 1.0)
+    h = 0.5 * (weights[:, :-1] + weights[:, 1:])
+    direction = jnp.sign(u - v)
+    scale = jnp.where(cross, 0.5 * h / (gap * gap), 0.0)
+    du = scale * direction * (u * u - 2.0 * u * v - v * v) - jnp.where(
+        cross, 0.5 * h, 0.0
+    ) * jnp.sign(u)
+    dv = scale * direction * (u * u + 2.0 * u * v - v * v) - jnp.where(
+        cross, 0.5 * h, 0.0
+    ) * jnp.sign(v)
+    zero = jnp.zeros_like(r[:, :1])
+    correction = jnp.concatenate([du, zero], 1) + jnp.concatenate([zero, dv], 1)
+    curvature = jnp.where(cross, 2.0 * h / (gap * gap * gap), 0.0)
+    q = [v * jac[k][:, :-1] - u * jac[k][:, 1:] for k in range(3)]
+    hessian = jnp.stack([jnp.sum(curvature * q[i] * q[j], -1) for i, j in _PAIRS])
+    return hessian, correction
+
+
+def _assemble(pairs):
+    """``(..., 3, 3)`` from the six distinct entries ``(6, ...)`` in :data:`_PAIRS` order."""
+    rows = [
+        jnp.stack([pairs[_PAIRS.index((min(i, j), max(i, j)))] for j in range(3)], -1)
+        for i in range(3)
+    ]
+    return jnp.stack(rows, -2)
+
+
+def _device_step(
+    lin: Linearisation, weights, quadratic, theta, lower, upper, inner: int, chain=None
+):
+    """The step of one group of single-lane problems, in ``jax.numpy`` (see the module
+    docstring): ``theta``, ``lower``, ``upper`` ``(K, 3)`` with ``K`` the flattened lanes of
+    ``lin``. With ``chain`` ``(n-1,)`` (static: whether model rows ``i`` and ``i+1`` are
+    consecutive samples of one time block) the Newton step on the interpolated model, else the
+    IRLS step of :func:`gauss_newton_step`."""
     count = theta.shape[0]
     # lane-major (K, n) rows, materialised once: XLA would otherwise recompute the residuals
-    # (a gather from the responses) inside every reweighted solve
+    # (a gather from the responses) inside every solve
     e, jac = jax.lax.optimization_barrier(
         (lin.r.reshape(-1, count).T, jnp.swapaxes(lin.jac.reshape(3, -1, count), 1, 2))
     )
@@ -257,31 +326,73 @@ def _device_step(lin: Linearisation, weights, quadratic, theta, lower, upper, in
     pinned = (lower >= upper) | ((theta <= lower) & (g > 0)) | ((theta >= upper) & (g < 0))
     free = (~pinned).astype(theta.dtype)
     floor = jnp.asarray(IRLS_FLOOR, e.dtype)
+    if chain is not None:
+        l1 = weights > 0 if quadratic is None else (weights > 0) & ~quadratic
+        links = jnp.asarray(chain)[None] & l1[:, :-1] & l1[:, 1:]
+        alphas = jnp.asarray(MODEL_ALPHAS, e.dtype)
+
+    def along(d):
+        d = d.astype(e.dtype)
+        return jac[0] * d[:, :1] + jac[1] * d[:, 1:2] + jac[2] * d[:, 2:]
+
+    def value(r):
+        magnitude = jnp.abs(r)
+        if quadratic is not None:
+            magnitude = jnp.where(quadratic, r * r, magnitude)
+        return jnp.sum(weights * magnitude, -1)
 
     def body(_, d):
-        d_model = d.astype(e.dtype)
-        r = e + (jac[0] * d_model[:, :1] + jac[1] * d_model[:, 1:2] + jac[2] * d_model[:, 2:])
+        r = e + along(d)
         omega = weights / jnp.maximum(jnp.abs(r), floor)
         if quadratic is not None:
             omega = jnp.where(quadratic, 2.0 * weights, omega)
-        products = [omega * jac[i] * jac[j] for i, j in _PAIRS] + [
-            omega * jac[i] * r for i in range(3)
-        ]
-        sums = jnp.sum(jnp.stack(products), axis=-1).astype(theta.dtype)  # one pass: (9, K)
-        hessian = jnp.stack(
-            [
-                jnp.stack([sums[_PAIRS.index((min(i, j), max(i, j)))] for j in range(3)], -1)
-                for i in range(3)
-            ],
-            -2,
+        slope = omega * r  # the trapezoid gradient's coefficient (w sign(r) on L1 rows)
+        if chain is None:  # IRLS: one fused pass over the model rows
+            products = [omega * jac[i] * jac[j] for i, j in _PAIRS] + [
+                slope * jac[i] for i in range(3)
+            ]
+            sums = jnp.sum(jnp.stack(products), axis=-1).astype(theta.dtype)  # (9, K)
+            return d + _solve(_assemble(sums[:6]), sums[6:].T, free, xp=jnp)
+        crossing, correction = segment_model(r, jac, weights, links)
+        majoriser = [jnp.sum(omega * jac[i] * jac[j], -1) for i, j in _PAIRS]
+        gradient = [jnp.sum(slope * jac[i], -1) for i in range(3)]
+        smooth = [jnp.sum(correction * jac[i], -1) for i in range(3)]
+        if quadratic is not None:  # L2 rows: their own (exact) curvature in the Newton model
+            exact = jnp.where(quadratic, omega, 0.0)
+            crossing = crossing + jnp.stack(
+                [jnp.sum(exact * jac[i] * jac[j], -1) for i, j in _PAIRS]
+            )
+        majoriser = jnp.stack(majoriser).astype(theta.dtype)
+        gradient = jnp.stack(gradient).astype(theta.dtype)
+        newton_h = crossing.astype(theta.dtype) + MAJORISER_SHARE * majoriser
+        newton = _solve(
+            _assemble(newton_h), (gradient + jnp.stack(smooth).astype(theta.dtype)).T, free, xp=jnp
         )
-        return d + _solve(hessian, sums[6:].T, free, xp=jnp)
+        irls = _solve(_assemble(majoriser), gradient.T, free, xp=jnp)
+        ahead = along(newton)
+        trials = jnp.stack([value(r + a * ahead) for a in MODEL_ALPHAS])  # (A, K)
+        best = jnp.argmin(trials, axis=0)
+        d_newton = d + alphas[best].astype(d.dtype)[:, None] * newton
+        better = value(r + along(irls)) < jnp.min(trials, axis=0)
+        return jnp.where(better[:, None], d + irls, d_newton)
 
     d = jax.lax.fori_loop(0, inner, body, jnp.zeros_like(theta))
     return jnp.where(jnp.isfinite(d), d, -g)
 
 
-@partial(jax.jit, static_argnames=("spec", "inner"))
+def model_chain(spec: KernelSpec, rows: int, frequencies: int) -> np.ndarray:
+    """``(rows - 1,)``: whether model rows ``i`` and ``i+1`` are consecutive samples of one
+    time block (the time blocks come first, each with the same number of rows; then the
+    frequency block's ``2 frequencies`` rows and the noise row, see
+    :func:`sostiae_jax.objective.linearise`)."""
+    blocks = sum(1 for name in block_names(spec) if name in TIME_BLOCKS)
+    other = (2 * frequencies if spec.use_freq else 0) + (1 if spec.use_noise else 0)
+    per_block = (rows - other) // blocks
+    index = np.arange(rows - 1)
+    return (index < per_block * blocks) & ((index + 1) % per_block != 0)
+
+
+@partial(jax.jit, static_argnames=("spec", "inner", "newton"))
 def linearise_step(
     arrays,
     theta,
@@ -291,18 +402,20 @@ def linearise_step(
     lower,
     upper,
     inner: int = INNER_ITERATIONS,
+    newton: bool = False,
 ):
     """The objective at theta ``(G, L, 3)`` and the Gauss-Newton step from there, in one
     jitted call (no residuals leave the device): ``(f (G L,), step (G L, 3))``.
 
-    For a group whose problems are single lanes (``members=None`` in
-    :func:`gauss_newton_step`, which computes the same step on the host): ``weights`` and
-    ``quadratic`` (or ``None``: every row L1) are the model rows' ``(n, G L)``, ``lower`` and
-    ``upper`` the bounds ``(G L, 3)``.
+    For a group whose problems are single lanes: ``weights`` and ``quadratic`` (or ``None``:
+    every row L1) are the model rows' ``(n, G L)``, ``lower`` and ``upper`` the bounds
+    ``(G L, 3)``. ``newton``: the Newton step on the interpolated model (the polish, see the
+    module docstring), else the IRLS step that :func:`gauss_newton_step` computes on the host.
     """
     lin = linearise(arrays, theta, spec)
     flat = theta.reshape(-1, 3)
-    step = _device_step(lin, weights, quadratic, flat, lower, upper, inner)
+    chain = model_chain(spec, lin.r.shape[0], arrays.points.shape[1]) if newton else None
+    step = _device_step(lin, weights, quadratic, flat, lower, upper, inner, chain)
     return lin.f.reshape(-1), step
 
 

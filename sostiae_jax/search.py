@@ -149,6 +149,7 @@ def refine(
             )
         )
     total = points * chunk.size
+    newton = role == "report"  # the polish: Newton on the interpolated model (gauss_newton)
     ladder = [max(MIN_COMPACT, -(-total // COMPACTION**k)) for k in range(1, 4)]
     ladder = [size for size in ladder if size < total]
     compacted: list[_Compacted] = []
@@ -169,6 +170,7 @@ def refine(
                 device_quadratic,
                 lower,
                 upper,
+                newton=newton,
             )
             return np.asarray(f), np.asarray(step)
         models = []
@@ -202,6 +204,7 @@ def refine(
             part.quadratic,
             lower[part.lanes],
             upper[part.lanes],
+            newton=newton,
         )
         f = np.full(total, np.inf)
         step = np.zeros_like(flat)

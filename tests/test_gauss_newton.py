@@ -35,21 +35,28 @@ def test_step_solves_a_zero_residual_l1_problem():
     np.testing.assert_allclose(step, d_true, atol=1e-4)
 
 
-def test_step_solves_a_least_squares_problem_in_one_solve():
-    # L2 rows: the linearised problem is quadratic, so one solve is exact
+def _least_squares_problem():
+    """Two lanes of L2 rows ``(lin, weights, box, expected)``: the linearised problem is
+    quadratic, so one solve is exact (``expected`` by ``np.linalg.lstsq``)."""
     rng = np.random.default_rng(2)
     jac = rng.normal(size=(3, 50, 1, 2))
     r0 = rng.normal(size=(50, 1, 2))
     weights = rng.uniform(0.5, 2.0, size=(50, 2))
     lin = Linearisation(np.zeros((1, 2)), np.zeros((1, 2, 3)), r0, jac)
     box = (np.full((2, 3), -1e3), np.full((2, 3), 1e3))
+    expected = []
+    for k in range(2):
+        a = jac[:, :, 0, k].T * np.sqrt(weights[:, k])[:, None]
+        expected.append(np.linalg.lstsq(a, -r0[:, 0, k] * np.sqrt(weights[:, k]), rcond=None)[0])
+    return lin, weights, box, np.array(expected)
+
+
+def test_step_solves_a_least_squares_problem_in_one_solve():
+    lin, weights, box, expected = _least_squares_problem()
     step = gauss_newton_step(
         [(lin, weights, np.ones((50, 2), bool))], np.zeros((2, 3)), *box, inner=1
     )
-    for k in range(2):
-        a = jac[:, :, 0, k].T * np.sqrt(weights[:, k])[:, None]
-        expected, *_ = np.linalg.lstsq(a, -r0[:, 0, k] * np.sqrt(weights[:, k]), rcond=None)
-        np.testing.assert_allclose(step[k], expected, rtol=1e-5)
+    np.testing.assert_allclose(step, expected, rtol=1e-5)
 
 
 def test_step_holds_gains_on_their_bounds():
@@ -165,9 +172,140 @@ def test_projected_gauss_newton_never_rises_and_respects_bounds():
     assert evaluations < 60  # converged problems stop the loop
 
 
-def test_the_jitted_step_is_the_host_step():
-    """``linearise_step``'s step (``_device_step``, jax.numpy) against ``gauss_newton_step``
-    (NumPy) on L1 rows with gains held on bounds and on L2 rows."""
+def _device(lin, weights, quadratic, theta, lower, upper, inner=4):
+    """``_device_step`` on host arrays, every pair of consecutive rows one segment."""
+    import jax.numpy as jnp
+
+    from sostiae_jax.gauss_newton import _device_step
+
+    device_lin = Linearisation(*(jnp.asarray(x) for x in lin))
+    chain = np.ones(lin.r.shape[0] - 1, bool)
+    q = None if quadratic is None else jnp.asarray(quadratic)
+    args = (jnp.asarray(weights), q, jnp.asarray(theta), lower, upper, inner, chain)
+    return np.asarray(_device_step(device_lin, *args))
+
+
+def _interpolated(r, jac, weights, chain, d):
+    """The objective that ``segment_model`` describes, from its definition: the trapezoid sum
+    ``sum w |r|`` with, on each linked segment where ``r`` changes sign, ``h (|u| + |v|) / 2``
+    replaced by ``h (u^2 + v^2) / (2 |u - v|)`` (``r (K, n)``, ``jac (3, K, n)``)."""
+    rd = r + np.einsum("ikn,ki->kn", jac, d)
+    total = np.sum(weights * np.abs(rd), axis=1)
+    u, v = rd[:, :-1], rd[:, 1:]
+    h = 0.5 * (weights[:, :-1] + weights[:, 1:])
+    cross = chain & (u * v < 0)
+    exact = h * (u * u + v * v) / (2 * np.where(cross, np.abs(u - v), 1.0))
+    return total + np.sum(np.where(cross, exact - h * (np.abs(u) + np.abs(v)) / 2, 0.0), axis=1)
+
+
+def test_the_segment_model_is_the_integral_of_the_interpolated_residual():
+    """On a sampled residual with several sign changes: the model's objective is the integral
+    of ``|r|`` over the straight lines between samples (by dense quadrature), and the gradient
+    and Hessian that ``segment_model`` gives are its derivatives (by central differences)."""
+    import jax.numpy as jnp
+
+    from sostiae_jax.gauss_newton import _PAIRS, segment_model
+
+    n, h = 60, 0.05
+    t = np.arange(n) * h
+    r = np.stack([np.sin(2.0 * t + 0.4) + 0.1, np.cos(3.1 * t) * np.exp(-0.3 * t) - 0.05])
+    rng = np.random.default_rng(3)
+    jac = (
+        np.stack(
+            [
+                np.stack([np.cos(a * t + b) for a, b in rng.uniform(0.2, 2.0, (2, 2))])
+                for _ in range(3)
+            ]
+        )
+        * 0.3
+    )
+    weights = np.full((2, n), h)
+    weights[:, [0, -1]] = h / 2
+    chain = np.ones((2, n - 1), bool)
+    d0 = np.array([[0.05, -0.02, 0.01], [0.0, 0.03, -0.04]])
+    # the objective: the integral of |linear interpolation| (no crossing in the end segments)
+    rd = r + np.einsum("ikn,ki->kn", jac, d0)
+    assert np.all(rd[:, 0] * rd[:, 1] > 0) and np.all(rd[:, -2] * rd[:, -1] > 0)
+    dense = np.linspace(0.0, t[-1], 200001)
+    for k in range(2):
+        quadrature = np.trapezoid(np.abs(np.interp(dense, t, rd[k])), dense)
+        assert _interpolated(r, jac, weights, chain, d0)[k] == pytest.approx(quadrature, rel=1e-7)
+    hessian, correction = segment_model(
+        jnp.asarray(rd), jnp.asarray(jac), jnp.asarray(weights), jnp.asarray(chain)
+    )
+    gradient = np.einsum("kn,ikn->ki", weights * np.sign(rd) + np.asarray(correction), jac)
+    eps = 1e-6
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = eps
+        up = _interpolated(r, jac, weights, chain, d0 + e)
+        down = _interpolated(r, jac, weights, chain, d0 - e)
+        np.testing.assert_allclose(gradient[:, i], (up - down) / (2 * eps), rtol=1e-6)
+
+    def grad_at(d, i):
+        rr = r + np.einsum("ikn,ki->kn", jac, d)
+        _, c = segment_model(
+            jnp.asarray(rr), jnp.asarray(jac), jnp.asarray(weights), jnp.asarray(chain)
+        )
+        return np.einsum("kn,kn->k", weights * np.sign(rr) + np.asarray(c), jac[i])
+
+    for (i, j), entry in zip(_PAIRS, np.asarray(hessian), strict=True):
+        e = np.zeros(3)
+        e[j] = eps
+        numeric = (grad_at(d0 + e, i) - grad_at(d0 - e, i)) / (2 * eps)
+        np.testing.assert_allclose(entry, numeric, rtol=1e-4, atol=1e-9)
+
+
+def test_the_device_step_solves_linear_problems():
+    """The default path's step (Newton on the interpolated model, in jax.numpy): an L1 problem
+    with a zero-residual minimiser, a least-squares problem in one pass, gains held on their
+    bounds, and never above the IRLS step of the host (the LP optimum as the reference)."""
+    d_true = np.array([[0.3, -0.2, 0.5], [1.0, 2.0, -1.0], [0.0, 0.1, 0.0], [-0.4, 0.4, 0.2]])
+    lin, weights = _linear_problem(d_true)
+    box = (np.full((4, 3), -10.0), np.full((4, 3), 10.0))
+    step = _device(lin, weights, None, np.zeros((4, 3)), *box)
+    np.testing.assert_allclose(step, d_true, atol=1e-6)
+    # held: Kd fixed (PI), Ki on its lower bound wants to decrease
+    lower, upper = np.zeros((4, 3)), np.full((4, 3), 10.0)
+    upper[:, 2] = 0.0
+    held = _device(
+        *_linear_problem(np.array([[0.3, -0.2, 0.5]] * 4)), None, np.zeros((4, 3)), lower, upper
+    )
+    assert np.all(held[:, 1:] == 0.0) and np.all(held[:, 0] > 0.0)
+    # L2 rows: one pass is the weighted least-squares solution
+    squares, w2, wide, expected = _least_squares_problem()
+    step = _device(squares, w2, np.ones((50, 2), bool), np.zeros((2, 3)), *wide, inner=1)
+    np.testing.assert_allclose(step, expected, rtol=1e-5)
+    # a problem with no zero residual: at or below IRLS, near the exact minimiser
+    members, member_w = _two_members()
+    box2 = (np.full((2, 3), -10.0), np.full((2, 3), 10.0))
+    for inner in (1, 4):
+        device = _device(members, member_w, None, np.zeros((2, 3)), *box2, inner=inner)
+        host = gauss_newton_step([(members, member_w, None)], np.zeros((2, 3)), *box2, inner=inner)
+        for k in range(2):
+            ours = _values(members, member_w, device[k])[k]
+            assert ours <= _values(members, member_w, host[k])[k] * (1 + 1e-12)
+    for k in range(2):
+        optimum = _lp_l1(members.r[:, 0, k], members.jac[:, :, 0, k], member_w[:, k])
+        assert _values(members, member_w, device[k])[k] <= optimum * (1 + 1e-3)
+
+
+def _lp_l1(r0, jac, weights):
+    """``min_d sum w |r0 + J' d|`` by linear programming (scipy.optimize.linprog)."""
+    import scipy.optimize
+
+    n = r0.size
+    c = np.concatenate([np.zeros(3), weights])
+    eye = np.eye(n)
+    a_ub = np.block([[jac.T, -eye], [-jac.T, -eye]])
+    b_ub = np.concatenate([-r0, r0])
+    bounds = [(-10, 10)] * 3 + [(0, None)] * n
+    return scipy.optimize.linprog(c, A_ub=a_ub, b_ub=b_ub, bounds=bounds).fun
+
+
+def test_the_jitted_irls_step_is_the_host_step():
+    """The refinement's jitted step (``_device_step`` without ``chain``, jax.numpy) against
+    ``gauss_newton_step`` (NumPy) on L1 rows with gains held on bounds and on L2 rows."""
     import jax.numpy as jnp
 
     from sostiae_jax.gauss_newton import _device_step

@@ -190,14 +190,16 @@ def test_the_reporting_grids_model_points_run_on_the_model_grid():
     np.testing.assert_allclose(np.asarray(coarse.g), np.asarray(full.g), rtol=0.05, atol=1e-4)
 
 
-def test_linearise_step_is_linearise_then_the_host_step():
+def test_linearise_step_is_linearise_then_a_descent_step():
     """The fused program (objective, linearisation and step in one jitted call) gives the
-    objective of :func:`linearise` and the step :func:`gauss_newton_step` makes of it."""
+    objective of :func:`linearise` and the host's IRLS step (:func:`gauss_newton_step`); its
+    Newton step (the polish's) lowers the linearised objective at least as much as that one and
+    lowers the loop's objective."""
     import jax.numpy as jnp
 
     from sostiae_jax.batching import Problem, make_chunk, prepare
     from sostiae_jax.gauss_newton import gauss_newton_step, linearise_step
-    from sostiae_jax.objective import linearise
+    from sostiae_jax.objective import linearise, objective
 
     case = sj.make_case("1/(s+1)^3", 10.0, PO, "PID")
     item = prepare(Problem((case,)), sj.TuneOptions())
@@ -206,14 +208,29 @@ def test_linearise_step_is_linearise_then_the_host_step():
     lower, upper = item.lower[None], item.upper[None]
     lin = linearise(batch.arrays, jnp.asarray(theta[None]), batch.spec)
     host = gauss_newton_step([(lin, batch.weights, batch.quadratic)], theta, lower, upper)
-    f, step = linearise_step(
-        batch.arrays,
-        jnp.asarray(theta[None]),
-        batch.spec,
-        jnp.asarray(batch.weights),
-        None,
-        lower,
-        upper,
-    )
+    args = (batch.arrays, jnp.asarray(theta[None]), batch.spec, jnp.asarray(batch.weights))
+    f, irls = linearise_step(*args, None, lower, upper)  # the refinement's step
     assert float(f[0]) == float(lin.f[0, 0])
-    np.testing.assert_allclose(np.asarray(step), host, rtol=1e-4, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(irls), host, rtol=1e-4, atol=1e-9)
+    f, step = linearise_step(*args, None, lower, upper, newton=True)  # the polish's
+    assert float(f[0]) == float(lin.f[0, 0])
+
+    def model(d):
+        r = np.asarray(lin.r[:, 0, 0], float) + np.asarray(lin.jac[:, :, 0, 0], float).T @ d
+        return float(np.sum(batch.weights[:, 0] * np.abs(r)))
+
+    step = np.asarray(step)
+    assert model(step[0]) <= model(host[0]) * (1 + 1e-6) < model(np.zeros(3))
+    moved = np.clip(theta + step, lower, upper)
+    after = float(objective(batch.arrays, jnp.asarray(moved[None]), batch.spec)[0, 0])
+    assert after < float(f[0])
+
+
+def test_model_chain_links_the_samples_of_each_time_block_only():
+    from sostiae_jax.gauss_newton import model_chain
+    from sostiae_jax.objective import KernelSpec
+
+    spec = KernelSpec("lanes", 100, use_load=True, use_freq=True, use_noise=True)
+    chain = model_chain(spec, 2 * 5 + 2 * 3 + 1, 3)  # 5 samples x 2 time blocks, 3 frequencies
+    expected = [True] * 4 + [False] + [True] * 4 + [False] * 7
+    assert chain.tolist() == expected
