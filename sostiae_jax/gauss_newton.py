@@ -283,12 +283,9 @@ def segment_model(r, jac, weights, chain):
     h = 0.5 * (weights[:, :-1] + weights[:, 1:])
     direction = jnp.sign(u - v)
     scale = jnp.where(cross, 0.5 * h / (gap * gap), 0.0)
-    du = scale * direction * (u * u - 2.0 * u * v - v * v) - jnp.where(
-        cross, 0.5 * h, 0.0
-    ) * jnp.sign(u)
-    dv = scale * direction * (u * u + 2.0 * u * v - v * v) - jnp.where(
-        cross, 0.5 * h, 0.0
-    ) * jnp.sign(v)
+    trapezoid = jnp.where(cross, 0.5 * h, 0.0)  # the trapezoid's h/2 per end, taken out
+    du = scale * direction * (u * u - 2.0 * u * v - v * v) - trapezoid * jnp.sign(u)
+    dv = scale * direction * (u * u + 2.0 * u * v - v * v) - trapezoid * jnp.sign(v)
     zero = jnp.zeros_like(r[:, :1])
     correction = jnp.concatenate([du, zero], 1) + jnp.concatenate([zero, dv], 1)
     curvature = jnp.where(cross, 2.0 * h / (gap * gap * gap), 0.0)
@@ -347,28 +344,24 @@ def _device_step(
         if quadratic is not None:
             omega = jnp.where(quadratic, 2.0 * weights, omega)
         slope = omega * r  # the trapezoid gradient's coefficient (w sign(r) on L1 rows)
-        if chain is None:  # IRLS: one fused pass over the model rows
-            products = [omega * jac[i] * jac[j] for i, j in _PAIRS] + [
-                slope * jac[i] for i in range(3)
-            ]
-            sums = jnp.sum(jnp.stack(products), axis=-1).astype(theta.dtype)  # (9, K)
-            return d + _solve(_assemble(sums[:6]), sums[6:].T, free, xp=jnp)
+        # one reduction per entry (XLA fuses them; a stacked (9, K, n) temporary was slower)
+        majoriser = jnp.stack([jnp.sum(omega * jac[i] * jac[j], -1) for i, j in _PAIRS])
+        gradient = jnp.stack([jnp.sum(slope * jac[i], -1) for i in range(3)])
+        majoriser, gradient = majoriser.astype(theta.dtype), gradient.astype(theta.dtype)
+        irls = _solve(_assemble(majoriser), gradient.T, free, xp=jnp)
+        if chain is None:  # the refinement: IRLS
+            return d + irls
         crossing, correction = segment_model(r, jac, weights, links)
-        majoriser = [jnp.sum(omega * jac[i] * jac[j], -1) for i, j in _PAIRS]
-        gradient = [jnp.sum(slope * jac[i], -1) for i in range(3)]
-        smooth = [jnp.sum(correction * jac[i], -1) for i in range(3)]
+        smooth = jnp.stack([jnp.sum(correction * jac[i], -1) for i in range(3)])
         if quadratic is not None:  # L2 rows: their own (exact) curvature in the Newton model
             exact = jnp.where(quadratic, omega, 0.0)
             crossing = crossing + jnp.stack(
                 [jnp.sum(exact * jac[i] * jac[j], -1) for i, j in _PAIRS]
             )
-        majoriser = jnp.stack(majoriser).astype(theta.dtype)
-        gradient = jnp.stack(gradient).astype(theta.dtype)
         newton_h = crossing.astype(theta.dtype) + MAJORISER_SHARE * majoriser
         newton = _solve(
-            _assemble(newton_h), (gradient + jnp.stack(smooth).astype(theta.dtype)).T, free, xp=jnp
+            _assemble(newton_h), (gradient + smooth.astype(theta.dtype)).T, free, xp=jnp
         )
-        irls = _solve(_assemble(majoriser), gradient.T, free, xp=jnp)
         ahead = along(newton)
         trials = jnp.stack([value(r + a * ahead) for a in MODEL_ALPHAS])  # (A, K)
         best = jnp.argmin(trials, axis=0)
