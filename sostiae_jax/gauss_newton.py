@@ -344,24 +344,32 @@ def _device_step(
         if quadratic is not None:
             omega = jnp.where(quadratic, 2.0 * weights, omega)
         slope = omega * r  # the trapezoid gradient's coefficient (w sign(r) on L1 rows)
-        # one reduction per entry (XLA fuses them; a stacked (9, K, n) temporary was slower)
-        majoriser = jnp.stack([jnp.sum(omega * jac[i] * jac[j], -1) for i, j in _PAIRS])
-        gradient = jnp.stack([jnp.sum(slope * jac[i], -1) for i in range(3)])
-        majoriser, gradient = majoriser.astype(theta.dtype), gradient.astype(theta.dtype)
-        irls = _solve(_assemble(majoriser), gradient.T, free, xp=jnp)
-        if chain is None:  # the refinement: IRLS
-            return d + irls
+        # IRLS: one fused pass over the model rows. The Newton pass below sums the same
+        # majoriser and gradient one reduction per entry: stacked there they cost 136-141 ->
+        # 154-168 ms per iteration, and summed that way here a lane's result came to depend on
+        # its batch (1/(s+1)^3 Kp 3e-5 apart alone and in a batch of three, test_api)
+        if chain is None:
+            products = [omega * jac[i] * jac[j] for i, j in _PAIRS] + [
+                slope * jac[i] for i in range(3)
+            ]
+            sums = jnp.sum(jnp.stack(products), axis=-1).astype(theta.dtype)  # (9, K)
+            return d + _solve(_assemble(sums[:6]), sums[6:].T, free, xp=jnp)
         crossing, correction = segment_model(r, jac, weights, links)
-        smooth = jnp.stack([jnp.sum(correction * jac[i], -1) for i in range(3)])
+        majoriser = [jnp.sum(omega * jac[i] * jac[j], -1) for i, j in _PAIRS]
+        gradient = [jnp.sum(slope * jac[i], -1) for i in range(3)]
+        smooth = [jnp.sum(correction * jac[i], -1) for i in range(3)]
         if quadratic is not None:  # L2 rows: their own (exact) curvature in the Newton model
             exact = jnp.where(quadratic, omega, 0.0)
             crossing = crossing + jnp.stack(
                 [jnp.sum(exact * jac[i] * jac[j], -1) for i, j in _PAIRS]
             )
+        majoriser = jnp.stack(majoriser).astype(theta.dtype)
+        gradient = jnp.stack(gradient).astype(theta.dtype)
         newton_h = crossing.astype(theta.dtype) + MAJORISER_SHARE * majoriser
         newton = _solve(
-            _assemble(newton_h), (gradient + smooth.astype(theta.dtype)).T, free, xp=jnp
+            _assemble(newton_h), (gradient + jnp.stack(smooth).astype(theta.dtype)).T, free, xp=jnp
         )
+        irls = _solve(_assemble(majoriser), gradient.T, free, xp=jnp)
         ahead = along(newton)
         trials = jnp.stack([value(r + a * ahead) for a in MODEL_ALPHAS])  # (A, K)
         best = jnp.argmin(trials, axis=0)
