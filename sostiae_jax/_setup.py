@@ -5,6 +5,9 @@ compilation cache, it is kept in ``$SOSTIAE_JAX_CACHE_DIR`` (default
 ``~/.cache/sostiae-jax/xla``); a second command-line run then skips most compiles.
 Set ``SOSTIAE_JAX_CACHE_DIR=""`` to turn it off.
 
+The package's own programs are compiled with :data:`COMPILER_OPTIONS` (through :func:`jit`, for
+those programs only: a user's other JAX programs are untouched).
+
 Several CPU devices are *not* forced by default: one XLA CPU computation already uses more than
 one core, and on a 2-core machine two forced host devices running at once were seen to deadlock
 with jax 0.10 (see ``benchmarks/README.md``). ``SOSTIAE_JAX_CPU_DEVICES=N`` asks for N host
@@ -14,6 +17,53 @@ devices (it sets ``--xla_force_host_platform_device_count`` if ``XLA_FLAGS`` doe
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from functools import partial, update_wrapper
+from typing import Any
+
+#: XLA options of every program the package compiles. ``xla_cpu_use_fusion_emitters=False``:
+#: the CPU backend's MLIR fusion emitters took 40-45 % of the compile time of the tuner's
+#: programs for no faster kernels (a fresh process's first call on the 264-case grid 24.5-25.8 s
+#: -> 17.8-18.5 s, the second call 4.0-4.3 s either way, the sum of the 264 objectives equal to
+#: 8e-8 relative; 2026-12-15, 2-core Xeon VM, jax 0.10.2, ``benchmarks/README.md``). It is a
+#: field of XLA's debug options that backends other than the CPU's do not read.
+COMPILER_OPTIONS: dict[str, Any] = {"xla_cpu_use_fusion_emitters": False}
+
+
+def jit(function: Callable | None = None, **kwargs: Any) -> Any:
+    """``jax.jit`` with :data:`COMPILER_OPTIONS` (usable as ``@jit`` or ``@jit(...)``).
+
+    JAX takes compiler options on top-level programs only, so a call made while tracing
+    (inside another ``jit``, ``grad`` or ``vmap``: an argument is a tracer) goes to a plain
+    ``jax.jit`` of the same function instead, and is compiled as part of its caller."""
+    if function is None:
+        return partial(jit, **kwargs)
+    return _Program(function, kwargs)
+
+
+class _Program:
+    """A function jitted twice: with :data:`COMPILER_OPTIONS` when called from Python, plain
+    when called under a trace (see :func:`jit`)."""
+
+    def __init__(self, function: Callable, kwargs: dict[str, Any]):
+        import jax
+
+        self.top = jax.jit(function, compiler_options=COMPILER_OPTIONS, **kwargs)
+        self.nested = jax.jit(function, **kwargs)
+        self._tracer = jax.core.Tracer
+        self._leaves = jax.tree_util.tree_leaves
+        update_wrapper(self, function)
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if any(isinstance(leaf, self._tracer) for leaf in self._leaves((args, kwargs))):
+            return self.nested(*args, **kwargs)
+        return self.top(*args, **kwargs)
+
+    def lower(self, *args: Any, **kwargs: Any) -> Any:
+        return self.top.lower(*args, **kwargs)
+
+    def _cache_size(self) -> int:
+        return self.top._cache_size()  # type: ignore[attr-defined]
 
 
 def configure_jax() -> None:

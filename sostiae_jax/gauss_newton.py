@@ -43,13 +43,13 @@ projected Adam needed hundreds and BFGS stalls at the L1 objective's kinks
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._setup import jit
 from .objective import TIME_BLOCKS, KernelSpec, Linearisation, block_names, linearise
 
 __all__ = [
@@ -393,7 +393,7 @@ def model_chain(spec: KernelSpec, rows: int, frequencies: int) -> np.ndarray:
     return (index < per_block * blocks) & ((index + 1) % per_block != 0)
 
 
-@partial(jax.jit, static_argnames=("spec", "inner", "newton"))
+@jit(static_argnames=("spec", "inner", "newton"))
 def linearise_step(
     arrays,
     theta,

@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._setup import jit
 from .batching import Chunk
 from .case import TuneOptions
 from .interrupt import check
@@ -309,7 +310,7 @@ def _combine(values, aggregate: _Aggregate):
     return jnp.where(jnp.isfinite(f), f, jnp.inf)
 
 
-@partial(jax.jit, static_argnames=("plan",))
+@jit(static_argnames=("plan",))
 def _evaluate(parts, aggregate, theta, plan: _Plan):
     """``(problem objective (G, P), member objectives (G, P, M))`` at theta ``(G, P, 3)``."""
     values = _member_values(parts, theta, plan)
@@ -365,7 +366,7 @@ class _State(NamedTuple):
     step: jax.Array  # () int
 
 
-@partial(jax.jit, static_argnames=("plan", "optimizer", "length", "modes"))
+@jit(static_argnames=("plan", "optimizer", "length", "modes"))
 def _segment(parts, aggregate, state: _State, lower, upper, steps, plan, optimizer, length, modes):
     """``length`` projected optax steps (those past ``steps`` leave the state as it is)."""
     shape = state.theta.shape

@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._setup import jit
 from .controller import continuous_law, frequency_response, high_frequency_gain, sampled_law
 from .lanes import continuous_response_lanes
 from .simulate import LaneArrays, continuous_response, delay_response, sampled_response
@@ -261,7 +262,7 @@ def lane_objective(row: GridArrays, theta, spec: KernelSpec):
     return _total(blocks, block_weights(arrays, spec), ok)[0, 0]
 
 
-@partial(jax.jit, static_argnames=("spec",))
+@jit(static_argnames=("spec",))
 def objective(arrays: GridArrays, theta, spec: KernelSpec):
     """The objective at theta ``(G, L, 3)`` -> ``(G, L)``; ``inf`` where it is not finite."""
     blocks, ok = _blocks(arrays, theta, spec)
@@ -303,7 +304,7 @@ def _model_grid(arrays: GridArrays, spec: KernelSpec) -> tuple[GridArrays, Kerne
     return model, spec._replace(n_steps=spec.model_steps, model_steps=0)
 
 
-@partial(jax.jit, static_argnames=("spec",))
+@jit(static_argnames=("spec",))
 def linearise(arrays: GridArrays, theta, spec: KernelSpec):
     """The objective at theta ``(G, L, 3)`` with what a Gauss-Newton step needs.
 
@@ -383,7 +384,7 @@ def model_weights(arrays: GridArrays, spec: KernelSpec, strides: np.ndarray, len
     return np.concatenate(weights).astype(MODEL_DTYPE), np.concatenate(quadratic)
 
 
-@partial(jax.jit, static_argnames=("spec",))
+@jit(static_argnames=("spec",))
 def simulate_runs(arrays: GridArrays, gains, spec: KernelSpec):
     """The responses every result reports, for absolute gains ``(L, 3)``: ``y`` and ``u`` after
     the setpoint step and ``y`` after the load step, each ``(N+1, L)``."""

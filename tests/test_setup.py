@@ -1,4 +1,5 @@
-"""The process-level guard against XLA's memory maps (sostiae_jax._setup.relieve_map_pressure)."""
+"""The process-level set-up (sostiae_jax._setup): the package's jit with its compiler options,
+and the guard against XLA's memory maps (relieve_map_pressure)."""
 
 import sys
 
@@ -43,3 +44,39 @@ def test_near_the_map_limit_the_compiled_programs_are_dropped_before_a_chunk(mon
 def test_off_linux_the_guard_is_a_no_op(monkeypatch):
     monkeypatch.setattr(_setup, "_map_limit", [None])
     assert _setup.relieve_map_pressure() is False
+
+
+def test_the_packages_programs_carry_its_compiler_options(monkeypatch):
+    import jax
+
+    seen = []
+    real = jax.jit
+
+    def spy(function, **kwargs):
+        seen.append(kwargs.get("compiler_options"))
+        return real(function, **kwargs)
+
+    monkeypatch.setattr("jax.jit", spy)
+    program = _setup.jit(lambda x: 2.0 * x)
+    assert seen == [_setup.COMPILER_OPTIONS, None]  # top-level, then the nested twin
+    assert _setup.COMPILER_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
+    assert program._cache_size() == 0 and float(program(1.5)) == 3.0
+    assert program._cache_size() == 1  # the call from Python ran the optioned program
+
+
+def test_a_program_called_under_a_trace_runs_as_part_of_its_caller():
+    """JAX refuses compiler options on a nested jit: inside the user's jit, grad or vmap the
+    package's programs must still work, and give what the top-level program gives."""
+    import jax
+    import jax.numpy as jnp
+
+    @_setup.jit(static_argnames=("power",))
+    def program(x, power):
+        return jnp.sum(x**power)
+
+    x = jnp.array([1.0, 2.0, 3.0])
+    assert float(program(x, power=3)) == 36.0
+    assert float(jax.jit(lambda v: program(v, power=3))(x)) == 36.0
+    np.testing.assert_allclose(jax.grad(lambda v: program(v, power=3))(x), 3.0 * x**2)
+    np.testing.assert_allclose(jax.vmap(lambda v: program(v, power=2))(x[:, None]), x**2)
+    assert program._cache_size() == 1  # the traced calls went to the plain twin
