@@ -282,14 +282,18 @@ class Linearisation(NamedTuple):
     jac: jax.Array
 
 
+def _model_valid(index):
+    """``(L, n)``: which model rows are a lane's own samples (the rest pad it, index 0)."""
+    return (jnp.arange(index.shape[1])[None, :] == 0) | (index > 0)
+
+
 def _model_grid(arrays: GridArrays, spec: KernelSpec) -> tuple[GridArrays, KernelSpec]:
     """The batch on its model grid: each lane's step ``model_stride`` times longer, so that
     sample ``i`` falls on model sample ``i stride`` of the reporting grid (exact: the loop's
     zero-order-hold recursion is exact for a step at any step length); targets and weights
     are those samples' (weights times the stride, zero past a lane's last model sample)."""
     index = arrays.model_index
-    valid = (jnp.arange(index.shape[1])[None, :] == 0) | (index > 0)
-    scale = jnp.where(valid, arrays.model_stride[:, None], 0.0)
+    scale = jnp.where(_model_valid(index), arrays.model_stride[:, None], 0.0)
 
     def at_samples(rows):
         return jnp.take_along_axis(rows, index, axis=1)
@@ -328,7 +332,12 @@ def linearise(arrays: GridArrays, theta, spec: KernelSpec):
         blocks, ok = _blocks(model_arrays, points, model_spec)
         values = _total(blocks, block_weights(model_arrays, model_spec), ok)
         values = values.reshape(4, groups, count)
-        residual = jnp.concatenate(list(blocks.values())).reshape(-1, 4, groups, count)
+        # past a lane's last model sample its model grid runs on past the horizon: those rows
+        # are zero, as on the full grid (the segment model would see their sign changes)
+        valid = _model_valid(arrays.model_index).T[:, None, :]
+        residual = jnp.concatenate(
+            [jnp.where(valid, b, 0.0) if name in TIME_BLOCKS else b for name, b in blocks.items()]
+        ).reshape(-1, 4, groups, count)
     else:
         blocks, ok = _blocks(arrays, points, spec)
         values = _total(blocks, block_weights(arrays, spec), ok).reshape(4, groups, count)

@@ -190,6 +190,29 @@ def test_the_reporting_grids_model_points_run_on_the_model_grid():
     np.testing.assert_allclose(np.asarray(coarse.g), np.asarray(full.g), rtol=0.05, atol=1e-4)
 
 
+def test_model_rows_past_a_lanes_own_samples_are_zero_on_the_model_grid():
+    """In a batch of horizons, a lane with fewer model samples than the longest is padded; on
+    the model grid its simulation runs on past its horizon there, and those rows must be zero
+    (as the full grid's are), or the segment model would see sign changes that are not its."""
+    import jax.numpy as jnp
+
+    from sostiae_jax.batching import Problem, make_chunk, prepare
+    from sostiae_jax.objective import linearise
+
+    cases = [sj.make_case("1/(s+1)^3", ts, PO, "PID") for ts in (10.0, 8.0)]
+    items = [prepare(Problem((case,)), sj.TuneOptions()) for case in cases]
+    batch = make_chunk(items, 2).groups[0].report
+    strides = np.asarray(batch.arrays.model_stride)
+    lengths = -(-np.array([g.n_steps + 1 for g in batch.grids]) // strides.astype(int))
+    assert batch.spec.model_steps > 0 and lengths[0] < lengths[1]  # lane 0 is padded
+    theta = jnp.asarray(np.array([[0.9, 0.5, 0.3], [0.9, 0.5, 0.3]])[None])
+    coarse = linearise(batch.arrays, theta, batch.spec)
+    full = linearise(batch.arrays, theta, batch.spec._replace(model_steps=0))
+    residual = np.asarray(coarse.r[:, 0, 0])
+    assert np.all(residual[lengths[0] :] == 0.0) and np.any(residual[: lengths[0]] != 0.0)
+    np.testing.assert_allclose(np.asarray(coarse.r), np.asarray(full.r), atol=1e-6)
+
+
 def test_linearise_step_is_linearise_then_a_descent_step():
     """The fused program (objective, linearisation and step in one jitted call) gives the
     objective of :func:`linearise` and the host's IRLS step (:func:`gauss_newton_step`); its
