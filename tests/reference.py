@@ -51,17 +51,35 @@ def sampled_controller(kp, ki, kd, structure, tf, h):
     return control.minreal(value, verbose=False)
 
 
+def _coefficients(system):
+    if not isinstance(system, control.TransferFunction):  # a P controller: a number
+        system = control.tf([float(system)], [1.0])
+    return np.asarray(system.num[0][0], dtype=float), np.asarray(system.den[0][0], dtype=float)
+
+
 def closed_loops(num, den, gains, structure, tf=0.0, b=1.0, c=1.0):
-    """``(setpoint -> y, setpoint -> u, load -> y)`` of the continuous loop, python-control."""
-    plant = control.tf(num, den)
-    feedback = controller(*gains, structure, tf)
-    reference = reference_part(*gains, structure, tf, b, c)
-    loops = (
-        reference * plant / (1 + feedback * plant),
-        reference / (1 + feedback * plant),
-        plant / (1 + feedback * plant),
+    """``(setpoint -> y, setpoint -> u, load -> y)`` of the continuous loop, python-control.
+
+    Built from the polynomials of ``G = nG/dG``, ``C = nC/dC`` and ``F = nF/dF`` (python-control
+    arithmetic) as exact ratios over the characteristic polynomial ``dG dC + nG nC``:
+    ``F G/(1 + C G) = nF nG dC / (dF char)``, ``F/(1 + C G) = nF dG dC / (dF char)``,
+    ``G/(1 + C G) = nG dC / char``, with the common factor ``dC = dF`` of C and F taken out.
+    (``control.feedback`` followed by ``control.minreal`` cancels near pairs approximately and
+    at high gains misses the load response by 2e-5 relative.)"""
+    n_g, d_g = np.asarray(num, dtype=float), np.asarray(den, dtype=float)
+    n_c, d_c = _coefficients(controller(*gains, structure, tf))
+    n_f, d_f = _coefficients(reference_part(*gains, structure, tf, b, c))
+    char = np.polyadd(np.polymul(d_g, d_c), np.polymul(n_g, n_c))
+    if d_f.shape == d_c.shape and np.allclose(d_f, d_c, rtol=0.0, atol=0.0):
+        common = np.array([1.0])  # dC / dF
+        over = np.array([1.0])
+    else:
+        common, over = d_c, d_f
+    return (
+        control.tf(np.polymul(np.polymul(n_f, n_g), common), np.polymul(over, char)),
+        control.tf(np.polymul(np.polymul(n_f, d_g), common), np.polymul(over, char)),
+        control.tf(np.polymul(n_g, d_c), char),
     )
-    return tuple(control.minreal(loop, verbose=False) for loop in loops)
 
 
 def sampled_response(num, den, delay_periods, gains, structure, tf, h, substeps, steps, d=0.0):
