@@ -16,10 +16,12 @@ from typing import Any
 import numpy as np
 
 from ..api import evaluate_cases, tune_cases
+from ..batching import Problem
 from ..case import make_case, split_options
 from ..plant import as_plant
-from ..robust import plant_family, tune_robust_batch
+from ..robust import RobustBatch, plant_family, tune_robust_batch
 from ..rules import simc_pi
+from ..runner import tune_problems
 from ..table import write_csv
 from ._common import markdown, pyplot, search_options
 
@@ -47,10 +49,24 @@ def run(out_dir: str = "results", quick: bool = False) -> dict[str, Any]:
     families = _families(quick)
     robust = tune_robust_batch([f for _, f, _ in families], TS, PO, "PID", **search_options(quick))
     nominal = tune_cases([make_case(f[n], TS, PO, "PID") for _, f, n in families], options)
+    # every member of every family under the nominal designs, in one call (one compiled batch)
+    member_cases = [[make_case(p, TS, PO, "PID") for p in family] for _, family, _ in families]
+    applied_all = evaluate_cases(
+        [case for cases in member_cases for case in cases],
+        np.concatenate(
+            [
+                np.tile([base.kp, base.ki, base.kd], (len(cases), 1))
+                for cases, base in zip(member_cases, nominal, strict=True)
+            ]
+        ),
+    )
     rows, shown = [], []
-    for (name, family, _), design, base in zip(families, robust, nominal, strict=True):
-        cases = [make_case(p, TS, PO, "PID") for p in family]
-        applied = evaluate_cases(cases, np.tile([base.kp, base.ki, base.kd], (len(cases), 1)))
+    offset = 0
+    for (name, _, _), design, base, cases in zip(
+        families, robust, nominal, member_cases, strict=True
+    ):
+        applied = list(applied_all)[offset : offset + len(cases)]
+        offset += len(cases)
         for label, members, gains in (
             ("robust (worst case)", design.members, design),
             ("nominal design", applied, base),
@@ -110,15 +126,34 @@ def run(out_dir: str = "results", quick: bool = False) -> dict[str, Any]:
 
 
 def _fopdt(quick: bool, options) -> list[dict[str, Any]]:
+    """The FOPDT rows: every ratio's family with its own spec, robust designs in one call and
+    the SIMC designs evaluated in one more (one compiled batch each, not one per ratio)."""
     ratios = FOPDT_RATIOS[:2] if quick else FOPDT_RATIOS
     families = [plant_family("exp(-L*s)/(s+1)", L=(0.5 * r, 1.5 * r), points=3) for r in ratios]
     specs = [3.0 * (1.0 + r) for r in ratios]  # Ts = 3 (T + L) of the nominal plant
+    member_cases = [
+        tuple(make_case(p, ts, 2.0, "PI") for p in family)
+        for family, ts in zip(families, specs, strict=True)
+    ]
+    problems = [Problem(cases, "max", (1.0 / len(cases),) * len(cases)) for cases in member_cases]
+    designs = RobustBatch(tune_problems(problems, options))
+    simc_gains = [simc_pi(as_plant(f"exp(-{ratio}*s)/(s+1)")) for ratio in ratios]
+    simc_all = evaluate_cases(
+        [case for cases in member_cases for case in cases],
+        np.concatenate(
+            [
+                np.tile([kp, ki, 0.0], (len(cases), 1))
+                for cases, (kp, ki) in zip(member_cases, simc_gains, strict=True)
+            ]
+        ),
+    )
     rows = []
-    for ratio, family, ts in zip(ratios, families, specs, strict=True):
-        design = tune_robust_batch([family], ts, 2.0, "PI", **search_options(quick))[0]
-        kp, ki = simc_pi(as_plant(f"exp(-{ratio}*s)/(s+1)"))
-        cases = [make_case(p, ts, 2.0, "PI") for p in family]
-        simc = evaluate_cases(cases, np.tile([kp, ki, 0.0], (len(cases), 1)))
+    offset = 0
+    for ratio, ts, cases, design, (kp, ki) in zip(
+        ratios, specs, member_cases, designs, simc_gains, strict=True
+    ):
+        simc = list(simc_all)[offset : offset + len(cases)]
+        offset += len(cases)
         for label, members, gains in (
             ("robust", design.members, (design.kp, design.ki)),
             ("SIMC nominal", simc, (kp, ki)),
