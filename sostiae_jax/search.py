@@ -97,9 +97,10 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
 
 
 #: Converged lanes are left out of the evaluations once the active ones fit in a quarter of
-#: those evaluated (a ladder of batch sizes: all, 1/4, 1/16, 1/64, at least 64), so that a few
-#: slow lanes do not cost the whole batch (the polish's tail: 10 of 256 lanes still active
-#: after 55 iterations, measured on the paper's plants, benchmarks/README.md). Batches of 64
+#: those evaluated (a ladder of batch sizes: all, 1/4, 1/16, 1/64, at least 64, each at most
+#: half the one before: :func:`compaction_ladder`), so that a few slow lanes do not cost the
+#: whole batch (the polish's tail: 10 of 256 lanes still active after 55 iterations, measured
+#: on the paper's plants, benchmarks/README.md). Batches of 64
 #: lanes or fewer are never compacted: each size is one more compiled program (about 1 s),
 #: and the 264-case grid ran as fast with a floor of 64 as with 8 (5.5 s vs 5.75 s warm).
 #: Halves instead of quarters took that grid's second call from 4.7-5.2 s to 3.8-4.2 s but
@@ -107,6 +108,19 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
 #: process and in sweeps over many horizons (2026-12-15, ``benchmarks/README.md``).
 COMPACTION = 4
 MIN_COMPACT = 64
+
+
+def compaction_ladder(total: int) -> list[int]:
+    """The batch sizes below ``total`` lanes that refine compacts to: ``total / COMPACTION^k``
+    for k = 1, 2, 3, at least :data:`MIN_COMPACT`, each at most half the size before it (a
+    level that saves less costs a compiled program for little: 320 lanes go to 80, not on to
+    64, which took 2.7 s to compile in a fresh process to save a fifth of a tail's steps)."""
+    ladder: list[int] = []
+    for k in range(1, 4):
+        size = max(MIN_COMPACT, -(-total // COMPACTION**k))
+        if size <= (ladder[-1] if ladder else total) // 2:
+            ladder.append(size)
+    return ladder
 
 
 class _Compacted:
@@ -150,8 +164,7 @@ def refine(
         )
     total = points * chunk.size
     newton = role == "report"  # the polish: Newton on the interpolated model (gauss_newton)
-    ladder = [max(MIN_COMPACT, -(-total // COMPACTION**k)) for k in range(1, 4)]
-    ladder = [size for size in ladder if size < total]
+    ladder = compaction_ladder(total)
     compacted: list[_Compacted] = []
 
     if members is None:  # single-lane problems of one group: the step is computed on device

@@ -80,6 +80,19 @@ def test_ms_limit_is_enforced_on_astroms_benchmark(paper_numbers):
     assert np.max(np.abs(1 / (1 + loop))) <= 1.6 * 1.01
 
 
+def test_the_compaction_ladder_halves_at_least_at_each_level():
+    from sostiae_jax.search import compaction_ladder
+
+    assert compaction_ladder(320) == [80]  # 320 -> 80, not on to 64 (a compile for a fifth)
+    assert compaction_ladder(960) == [240, 64]
+    assert compaction_ladder(4096) == [1024, 256, 64]
+    assert compaction_ladder(128) == [64] and compaction_ladder(100) == []
+    for total in range(1, 5000, 7):
+        ladder = compaction_ladder(total)
+        assert all(size >= 64 for size in ladder)
+        assert all(2 * b <= a for a, b in zip([total, *ladder][:-1], ladder, strict=True))
+
+
 def test_compacting_converged_lanes_changes_no_result(monkeypatch):
     # the refine/polish loop evaluates only active lanes once they fit a quarter of the batch;
     # lanes are independent, so the gains must be those of evaluating every lane every time
