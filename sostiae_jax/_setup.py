@@ -21,13 +21,24 @@ from collections.abc import Callable
 from functools import partial, update_wrapper
 from typing import Any
 
-#: XLA options of every program the package compiles. ``xla_cpu_use_fusion_emitters=False``:
-#: the CPU backend's MLIR fusion emitters took 40-45 % of the compile time of the tuner's
-#: programs for no faster kernels (a fresh process's first call on the 264-case grid 24.5-25.8 s
-#: -> 17.8-18.5 s, the second call 4.0-4.3 s either way, the sum of the 264 objectives equal to
-#: 8e-8 relative; 2026-12-15, 2-core Xeon VM, jax 0.10.2, ``benchmarks/README.md``). It is a
-#: field of XLA's debug options that backends other than the CPU's do not read.
-COMPILER_OPTIONS: dict[str, Any] = {"xla_cpu_use_fusion_emitters": False}
+
+def compiler_options(xla_flags: str) -> dict[str, Any]:
+    """The XLA options of every program the package compiles, given the user's ``XLA_FLAGS``.
+
+    ``xla_cpu_use_fusion_emitters=False``: the CPU backend's MLIR fusion emitters took 40-45 %
+    of the compile time of the tuner's programs for no faster kernels (a fresh process's first
+    call on the 264-case grid 24.5-25.8 s -> 17.8-18.5 s, the second call 4.0-4.3 s either way,
+    the sum of the 264 objectives equal to 8e-8 relative; 2026-12-15, 2-core Xeon VM, jax
+    0.10.2, ``benchmarks/README.md``). It is a field of XLA's debug options that backends other
+    than the CPU's do not read. A setting of it in ``XLA_FLAGS`` wins (nothing is overridden).
+    """
+    if "xla_cpu_use_fusion_emitters" in xla_flags:
+        return {}
+    return {"xla_cpu_use_fusion_emitters": False}
+
+
+#: :func:`compiler_options` of this process's ``XLA_FLAGS`` at import.
+COMPILER_OPTIONS: dict[str, Any] = compiler_options(os.environ.get("XLA_FLAGS", ""))
 
 
 def jit(function: Callable | None = None, **kwargs: Any) -> Any:

@@ -59,9 +59,16 @@ def test_the_packages_programs_carry_its_compiler_options(monkeypatch):
     monkeypatch.setattr("jax.jit", spy)
     program = _setup.jit(lambda x: 2.0 * x)
     assert seen == [_setup.COMPILER_OPTIONS, None]  # top-level, then the nested twin
-    assert _setup.COMPILER_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
     assert program._cache_size() == 0 and float(program(1.5)) == 3.0
     assert program._cache_size() == 1  # the call from Python ran the optioned program
+
+
+def test_the_compiler_options_leave_a_users_xla_flags_alone():
+    assert _setup.compiler_options("") == {"xla_cpu_use_fusion_emitters": False}
+    assert _setup.compiler_options("--xla_cpu_multi_thread_eigen=false") == {
+        "xla_cpu_use_fusion_emitters": False
+    }
+    assert _setup.compiler_options("--xla_cpu_use_fusion_emitters=true") == {}
 
 
 def test_a_program_called_under_a_trace_runs_as_part_of_its_caller():
