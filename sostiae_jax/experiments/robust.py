@@ -37,6 +37,22 @@ def _families(quick: bool):
     return [("gain +-40 %", gain, 1), ("lag T 0.3..3", lag, 0 if quick else 1)]
 
 
+def _evaluate_families(member_cases, gains) -> list[list[Any]]:
+    """Every family's member cases under that family's ``(Kp, Ki, Kd)``, evaluated in one call
+    (one compiled batch, not one per family); the results split back per family."""
+    flat = evaluate_cases(
+        [case for cases in member_cases for case in cases],
+        np.concatenate(
+            [np.tile(g, (len(cases), 1)) for cases, g in zip(member_cases, gains, strict=True)]
+        ),
+    )
+    results, start = [], 0
+    for cases in member_cases:
+        results.append([flat[i] for i in range(start, start + len(cases))])
+        start += len(cases)
+    return results
+
+
 def _worst(results, key: str) -> float:
     return float(max(getattr(r, key) for r in results))
 
@@ -49,24 +65,12 @@ def run(out_dir: str = "results", quick: bool = False) -> dict[str, Any]:
     families = _families(quick)
     robust = tune_robust_batch([f for _, f, _ in families], TS, PO, "PID", **search_options(quick))
     nominal = tune_cases([make_case(f[n], TS, PO, "PID") for _, f, n in families], options)
-    # every member of every family under the nominal designs, in one call (one compiled batch)
     member_cases = [[make_case(p, TS, PO, "PID") for p in family] for _, family, _ in families]
-    applied_all = evaluate_cases(
-        [case for cases in member_cases for case in cases],
-        np.concatenate(
-            [
-                np.tile([base.kp, base.ki, base.kd], (len(cases), 1))
-                for cases, base in zip(member_cases, nominal, strict=True)
-            ]
-        ),
-    )
+    nominal_gains = [(base.kp, base.ki, base.kd) for base in nominal]
     rows, shown = [], []
-    offset = 0
-    for (name, _, _), design, base, cases in zip(
-        families, robust, nominal, member_cases, strict=True
+    for (name, _, _), design, base, applied in zip(
+        families, robust, nominal, _evaluate_families(member_cases, nominal_gains), strict=True
     ):
-        applied = list(applied_all)[offset : offset + len(cases)]
-        offset += len(cases)
         for label, members, gains in (
             ("robust (worst case)", design.members, design),
             ("nominal design", applied, base),
@@ -138,22 +142,11 @@ def _fopdt(quick: bool, options) -> list[dict[str, Any]]:
     problems = [Problem(cases, "max", (1.0 / len(cases),) * len(cases)) for cases in member_cases]
     designs = RobustBatch(tune_problems(problems, options))
     simc_gains = [simc_pi(as_plant(f"exp(-{ratio}*s)/(s+1)")) for ratio in ratios]
-    simc_all = evaluate_cases(
-        [case for cases in member_cases for case in cases],
-        np.concatenate(
-            [
-                np.tile([kp, ki, 0.0], (len(cases), 1))
-                for cases, (kp, ki) in zip(member_cases, simc_gains, strict=True)
-            ]
-        ),
-    )
+    simc_runs = _evaluate_families(member_cases, [(kp, ki, 0.0) for kp, ki in simc_gains])
     rows = []
-    offset = 0
-    for ratio, ts, cases, design, (kp, ki) in zip(
-        ratios, specs, member_cases, designs, simc_gains, strict=True
+    for ratio, ts, design, (kp, ki), simc in zip(
+        ratios, specs, designs, simc_gains, simc_runs, strict=True
     ):
-        simc = list(simc_all)[offset : offset + len(cases)]
-        offset += len(cases)
         for label, members, gains in (
             ("robust", design.members, (design.kp, design.ki)),
             ("SIMC nominal", simc, (kp, ki)),
