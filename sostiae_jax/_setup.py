@@ -25,12 +25,13 @@ from typing import Any
 def compiler_options(xla_flags: str) -> dict[str, Any]:
     """The XLA options of every program the package compiles, given the user's ``XLA_FLAGS``.
 
-    ``xla_cpu_use_fusion_emitters=False``: the CPU backend's MLIR fusion emitters took 40-45 %
-    of the compile time of the tuner's programs for no faster kernels (a fresh process's first
-    call on the 264-case grid 24.5-25.8 s -> 17.8-18.5 s, the second call 4.0-4.3 s either way,
-    the sum of the 264 objectives equal to 8e-8 relative; 2026-12-15, 2-core Xeon VM, jax
-    0.10.2, ``benchmarks/README.md``). It is a field of XLA's debug options that backends other
-    than the CPU's do not read. A setting of it in ``XLA_FLAGS`` wins (nothing is overridden).
+    ``xla_cpu_use_fusion_emitters=False``: the CPU backend's MLIR fusion emitters took 40 % of
+    the compile time of the tuner's programs for no faster kernels. Measured by
+    ``benchmarks/compile_options.py`` on the 264-case grid in fresh processes (2026-12-15,
+    2-core Xeon VM, jax 0.10.2): XLA compile 11.8-13.6 s -> 7.1-7.7 s, first call 18.6-21.3 s
+    -> 13.6-14.7 s, second call 4.5-4.7 s vs 3.6-4.3 s, objectives equal to 8e-8 relative.
+    It is a field of XLA's debug options that backends other than the CPU's do not read. A
+    setting of it in ``XLA_FLAGS`` wins (nothing is overridden).
     """
     if "xla_cpu_use_fusion_emitters" in xla_flags:
         return {}
