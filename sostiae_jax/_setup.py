@@ -46,11 +46,15 @@ def jit(function: Callable | None = None, **kwargs: Any) -> Any:
     """``jax.jit`` with :data:`COMPILER_OPTIONS` (usable as ``@jit`` or ``@jit(...)``).
 
     JAX takes compiler options on top-level programs only, so a call made while tracing
-    (inside another ``jit``, ``grad`` or ``vmap``: an argument is a tracer) goes to a plain
-    ``jax.jit`` of the same function instead, and is compiled as part of its caller."""
+    (inside another ``jit``, ``grad`` or ``vmap``) goes to a plain ``jax.jit`` of the same
+    function instead, and is compiled as part of its caller."""
     if function is None:
         return partial(jit, **kwargs)
     return _Program(function, kwargs)
+
+
+def _clean() -> bool:
+    return True
 
 
 class _Program:
@@ -64,12 +68,18 @@ class _Program:
         self.nested = jax.jit(function, **kwargs)
         self._tracer = jax.core.Tracer
         self._leaves = jax.tree_util.tree_leaves
+        try:  # also a call on constants inside the user's jit (no tracer among the arguments)
+            from jax._src.core import trace_state_clean
+        except ImportError:  # a JAX without it: tracer arguments are still caught
+            trace_state_clean = _clean
+        self._clean = trace_state_clean
         update_wrapper(self, function)
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
-        if any(isinstance(leaf, self._tracer) for leaf in self._leaves((args, kwargs))):
-            return self.nested(*args, **kwargs)
-        return self.top(*args, **kwargs)
+        traced = not self._clean() or any(
+            isinstance(leaf, self._tracer) for leaf in self._leaves((args, kwargs))
+        )
+        return (self.nested if traced else self.top)(*args, **kwargs)
 
     def lower(self, *args: Any, **kwargs: Any) -> Any:
         return self.top.lower(*args, **kwargs)

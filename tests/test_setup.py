@@ -86,4 +86,6 @@ def test_a_program_called_under_a_trace_runs_as_part_of_its_caller():
     assert float(jax.jit(lambda v: program(v, power=3))(x)) == 36.0
     np.testing.assert_allclose(jax.grad(lambda v: program(v, power=3))(x), 3.0 * x**2)
     np.testing.assert_allclose(jax.vmap(lambda v: program(v, power=2))(x[:, None]), x**2)
+    # on constants inside the user's jit: no tracer among the arguments, still under a trace
+    assert float(jax.jit(lambda: program(x, power=3))()) == 36.0  # x: a concrete array
     assert program._cache_size() == 1  # the traced calls went to the plain twin
