@@ -29,10 +29,9 @@ events = collections.defaultdict(list)
 monitoring.register_event_duration_secs_listener(
     lambda name, secs, **kwargs: events[name].append(secs))
 import sostiae_jax as sj
-plants = [([1.0], [1.0, 1.0]), ([1.0], [1.0, 2.0, 1.0]), ([1.0], [1.0, 3.0, 3.0, 1.0])]
-ts = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 7.0, 10.0)
-po = (0.5, 1.0, 2.0, 3.0, 5.0, 7.0, 10.0, 12.0, 15.0, 20.0, 25.0)
-cases = [sj.make_case(p, t, o, "PID") for p in plants for t in ts for o in po]
+sys.path.insert(0, sys.argv[2])
+from throughput import PLANTS_A, PO_A, TS_A  # set (a), defined once
+cases = [sj.make_case(p, t, o, "PID") for p in PLANTS_A for t in TS_A for o in PO_A]
 count = int(sys.argv[1]); cases = (cases * (count // len(cases) + 1))[:count]
 t0 = time.perf_counter(); r = sj.tune_cases(cases); first = time.perf_counter() - t0
 compiled = {k: (len(v), sum(v)) for k, v in events.items()}
@@ -67,7 +66,7 @@ def main() -> None:
             env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
             env.update(XLA_FLAGS=flags, SOSTIAE_JAX_CACHE_DIR="", PYTHONPATH=here)
             run = subprocess.run(
-                [sys.executable, "-c", CHILD, str(args.cases)],
+                [sys.executable, "-c", CHILD, str(args.cases), os.path.join(here, "benchmarks")],
                 capture_output=True,
                 text=True,
                 env=env,
