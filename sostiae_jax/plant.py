@@ -138,13 +138,31 @@ def _control_if_imported():
 Realisation = tuple[np.ndarray, np.ndarray, np.ndarray, float]
 
 
-def _realise(num: np.ndarray, den: np.ndarray) -> Realisation:
-    import scipy.signal
+#: Leading numerator coefficients within this of zero (after dividing by ``den[0]``) are zero,
+#: as in ``scipy.signal.normalize``.
+NUMERATOR_ZERO = 1e-14
 
-    a, b, c, d = scipy.signal.tf2ss(num, den)
-    if a.size == 0:
-        return np.zeros((0, 0)), np.zeros(0), np.zeros(0), float(np.ravel(d)[0])
-    return _balance(a, b, c, d)
+
+def _realise(num: np.ndarray, den: np.ndarray) -> Realisation:
+    """A balanced realisation of ``num/den``: the controller canonical form of
+    ``scipy.signal.tf2ss`` (the same matrices, built here: importing ``scipy.signal`` took
+    1.1-1.4 s of a command-line run), balanced by ``scipy.linalg.matrix_balance``."""
+    num = np.asarray(num, dtype=np.float64) / den[0]
+    den = np.asarray(den, dtype=np.float64) / den[0]
+    order = len(den) - 1
+    padded = np.zeros(order + 1)
+    padded[order + 1 - len(num) :] = num
+    leading = np.cumprod(np.abs(padded) <= NUMERATOR_ZERO).astype(bool)
+    padded[leading] = 0.0
+    if order == 0:
+        return np.zeros((0, 0)), np.zeros(0), np.zeros(0), float(padded[0])
+    a = np.zeros((order, order))
+    a[0] = -den[1:]
+    a[1:, :-1] = np.eye(order - 1)
+    b = np.zeros(order)
+    b[0] = 1.0
+    c = padded[1:] - padded[0] * den[1:]
+    return _balance(a, b, c, padded[0])
 
 
 def _balance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: Any) -> Realisation:

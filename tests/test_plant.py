@@ -55,3 +55,32 @@ def test_bad_plants_give_one_line_errors(given, kwargs, fragment):
         as_plant(given, **kwargs)
     assert fragment in str(info.value)
     assert "\n" not in str(info.value)
+
+
+def test_the_realisation_is_scipys_controller_canonical_form_balanced():
+    """The package builds tf2ss's matrices itself (importing scipy.signal costs a second of a
+    command-line run): they must be scipy's, to the bit, then balanced, including numerators
+    with leading coefficients at zero or within 1e-14 of it (scipy's normalize zeroes them)."""
+    import warnings
+
+    import scipy.linalg
+    import scipy.signal
+
+    from sostiae_jax.plant import _realise
+
+    rng = np.random.default_rng(3)
+    pairs = [([0.0, 1.0], [1.0, 2.0, 1.0]), ([1e-16, 1.0, 1.0], [1.0, 2.0, 1.0]), ([2, 1], [3, 1])]
+    for _ in range(60):
+        order = int(rng.integers(1, 9))
+        pairs.append((rng.normal(size=int(rng.integers(1, order + 2))), rng.normal(size=order + 1)))
+    for num, den in pairs:
+        num, den = np.asarray(num, dtype=float), np.asarray(den, dtype=float)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", scipy.signal.BadCoefficients)
+            a, b, c, d = scipy.signal.tf2ss(num, den)
+        balanced, (scale, _) = scipy.linalg.matrix_balance(a, permute=False, separate=True)
+        got = _realise(num, den)
+        np.testing.assert_array_equal(got[0], balanced)
+        np.testing.assert_array_equal(got[1], b[:, 0] / scale)
+        np.testing.assert_array_equal(got[2], c[0] * scale)
+        assert got[3] == d[0, 0]
