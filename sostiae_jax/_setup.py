@@ -6,7 +6,9 @@ compilation cache, it is kept in ``$SOSTIAE_JAX_CACHE_DIR`` (default
 Set ``SOSTIAE_JAX_CACHE_DIR=""`` to turn it off.
 
 The package's own programs are compiled with :data:`COMPILER_OPTIONS` (through :func:`jit`, for
-those programs only: a user's other JAX programs are untouched).
+those programs only: a user's other JAX programs are untouched), and kept compiled between
+processes in the :func:`program_store` beside JAX's cache, so that the next process loads them
+without tracing and lowering them again.
 
 Several CPU devices are *not* forced by default: one XLA CPU computation already uses more than
 one core, and on a 2-core machine two forced host devices running at once were seen to deadlock
@@ -16,7 +18,15 @@ devices (it sets ``--xla_force_host_platform_device_count`` if ``XLA_FLAGS`` doe
 
 from __future__ import annotations
 
+import hashlib
+import inspect
+import logging
 import os
+import pickle
+import platform
+import re
+import threading
+import weakref
 from collections.abc import Callable
 from functools import partial, update_wrapper
 from typing import Any
@@ -57,9 +67,28 @@ def _clean() -> bool:
     return True
 
 
+class _BrokenCopy(Exception):
+    """A compiled program that does not survive being written and loaded back."""
+
+
+#: Compiler options of a compile meant for the store after JAX's cache answered the first:
+#: an explicit setting of an XLA option to its default (the same code, another cache key).
+STORE_VARIANT: dict[str, Any] = {"xla_cpu_enable_fast_math": False}
+
+
+class _Unkeyed(Exception):
+    """A call whose program cannot be named across processes (it runs through ``jax.jit``)."""
+
+
+#: Bumped when the layout of a stored program changes.
+STORE_FORMAT = 1
+_PROGRAMS: weakref.WeakSet[_Program] = weakref.WeakSet()
+
+
 class _Program:
     """A function jitted twice: with :data:`COMPILER_OPTIONS` when called from Python, plain
-    when called under a trace (see :func:`jit`)."""
+    when called under a trace (see :func:`jit`); a call from Python runs a compiled program
+    from the :func:`program_store` when there is one (see :func:`program_store`)."""
 
     def __init__(self, function: Callable, kwargs: dict[str, Any]):
         import jax
@@ -73,19 +102,278 @@ class _Program:
         except ImportError:  # a JAX without it: tracer arguments are still caught
             trace_state_clean = _clean
         self._clean = trace_state_clean
+        static = kwargs.get("static_argnames", ())
+        self._static = (static,) if isinstance(static, str) else tuple(static)
+        names = list(inspect.signature(function).parameters)
+        self._static_positions = frozenset(names.index(n) for n in self._static if n in names)
+        self._name = f"{function.__module__}.{function.__qualname__}"
+        self._loaded: dict[Any, Any] = {}
+        _PROGRAMS.add(self)
         update_wrapper(self, function)
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         traced = not self._clean() or any(
             isinstance(leaf, self._tracer) for leaf in self._leaves((args, kwargs))
         )
-        return (self.nested if traced else self.top)(*args, **kwargs)
+        if traced:
+            return self.nested(*args, **kwargs)
+        store = program_store()
+        if store is None:
+            return self.top(*args, **kwargs)
+        try:
+            key, dynamic = self._key(args, kwargs)
+        except Exception:  # noqa: BLE001 (placed arrays, or bad input: jax.jit says what)
+            return self.top(*args, **kwargs)
+        compiled = self._loaded.get(key)
+        if compiled is None:
+            compiled, output = self._load_or_compile(store, key, args, kwargs, dynamic)
+            self._loaded[key] = compiled
+            if output is not None:
+                return output
+        return compiled(*dynamic[0], **dynamic[1])
+
+    def _key(self, args: tuple, kwargs: dict) -> tuple[Any, tuple[tuple, dict]]:
+        """``(key, (dynamic args, dynamic kwargs))``: the key names the compiled program of this
+        call (the dynamic arguments' tree and types, the static ones' values), as ``jax.jit``
+        would; the dynamic arguments are what that program is called with."""
+        import jax
+
+        statics = tuple((i, a) for i, a in enumerate(args) if i in self._static_positions)
+        statics += tuple(sorted((k, v) for k, v in kwargs.items() if k in self._static))
+        dynamic_args = tuple(a for i, a in enumerate(args) if i not in self._static_positions)
+        dynamic_kwargs = {k: v for k, v in kwargs.items() if k not in self._static}
+        leaves, tree = jax.tree_util.tree_flatten((dynamic_args, dynamic_kwargs))
+        types = []
+        for leaf in leaves:
+            if isinstance(leaf, jax.Array) and leaf.sharding.device_set != _default_devices():
+                raise _Unkeyed  # placed by the caller: leave the placement to jax.jit
+            types.append(jax.typeof(leaf))
+        return (tree, tuple(types), statics), (dynamic_args, dynamic_kwargs)
+
+    def _load_or_compile(
+        self, store: str, key: Any, args: tuple, kwargs: dict, dynamic: tuple[tuple, dict]
+    ) -> tuple[Any, Any]:
+        """``(program, output)``: the compiled program of ``key`` from the store (output
+        ``None``), else lowered and compiled as ``jax.jit`` would (through JAX's persistent
+        cache), stored if it can be (:func:`_store`, which gives the call's output)."""
+        from jax.experimental import serialize_executable
+
+        tree, types, statics = key
+        name = repr((self._name, str(tree), [repr(t) for t in types], statics))
+        if " at 0x" in name:  # a static argument or a pytree node without a stable repr
+            return self.top.lower(*args, **kwargs).compile(), None
+        digest = hashlib.sha256(f"{_environment()}|{name}".encode()).hexdigest()
+        path = os.path.join(store, f"{digest}.program")
+        try:
+            with open(path, "rb") as file:
+                payload, out_tree, targets = pickle.load(file)
+            _prepare_targets(targets)
+            return serialize_executable.deserialize_and_load(payload, tree, out_tree), None
+        except FileNotFoundError:
+            pass
+        except Exception as error:  # noqa: BLE001 (a stale or damaged file: compile again)
+            _log.debug("stored program %s not loaded: %s", path, error)
+        lowered = self.top.lower(*args, **kwargs)
+        _compiles.hit = False
+        compiled = lowered.compile()
+        if not _compiles.hit:
+            try:
+                return compiled, _store(path, compiled, lowered, tree, dynamic)
+            except _BrokenCopy as error:  # e.g. an executable JAX had loaded before
+                _log.debug("program %s not stored: %s", path, error)
+            except Exception as error:  # noqa: BLE001 (not storable: the next process compiles)
+                _log.debug("program %s not stored: %s", path, error)
+                return compiled, None
+        # JAX's cache answered: compile once more, under a key that cache does not have
+        _compiles.hit = False
+        fresh = lowered.compile(compiler_options=STORE_VARIANT)
+        if _compiles.hit:
+            return compiled, None
+        try:
+            return fresh, _store(path, fresh, lowered, tree, dynamic)
+        except Exception as error:  # noqa: BLE001
+            _log.debug("program %s not stored: %s", path, error)
+            return compiled, None
 
     def lower(self, *args: Any, **kwargs: Any) -> Any:
         return self.top.lower(*args, **kwargs)
 
     def _cache_size(self) -> int:
-        return self.top._cache_size()  # type: ignore[attr-defined]
+        return self.top._cache_size() + len(self._loaded)  # type: ignore[attr-defined]
+
+
+_log = logging.getLogger(__name__)
+_CUSTOM_CALL = re.compile(r"custom_call @([\w.$-]+)")
+
+
+def _prepare_targets(targets: list[str]) -> None:
+    """Make ready the library functions that a stored program calls (XLA custom calls).
+
+    jaxlib binds its LAPACK kernels when the first program that needs one is lowered, so a
+    process that loads such a program without lowering anything would call through unset
+    pointers (a segmentation fault, measured with ``jnp.linalg.solve``). Any other target is
+    refused (``ValueError``): the program is then compiled as JAX does."""
+    if any(not target.startswith("lapack_") for target in targets):
+        raise ValueError(f"custom calls outside LAPACK: {targets}")
+    if targets:
+        from jax._src.lax import linalg
+
+        linalg.initialize_lapack()
+
+
+def _store(path: str, compiled: Any, lowered: Any, tree: Any, dynamic: tuple[tuple, dict]):
+    """Write ``compiled`` to ``path`` if a copy loaded back from its bytes gives the same
+    outputs on the call's arguments ``dynamic``; returns those outputs.
+
+    XLA's CPU executables do not always survive the round trip: one that JAX loaded from its
+    persistent cache serialises without the code of its kernels (the copy fails with
+    ``NOT_FOUND: Function ... not found``, jax 0.10.2). Such compiles are not offered here
+    (JAX reports its cache hits, :func:`_on_event`), and the check catches any other."""
+    import jax
+    import numpy as np
+    from jax.experimental import serialize_executable
+
+    targets = sorted(set(_CUSTOM_CALL.findall(lowered.as_text())))
+    _prepare_targets(targets)  # refuses a target that a new process might not have ready
+    payload, _, out_tree = serialize_executable.serialize(compiled)
+    copy = serialize_executable.deserialize_and_load(payload, tree, out_tree)
+    output = compiled(*dynamic[0], **dynamic[1])
+    try:
+        again = jax.tree_util.tree_leaves(copy(*dynamic[0], **dynamic[1]))
+        again = [np.asarray(leaf) for leaf in again]  # a missing kernel raises here
+    except jax.errors.JaxRuntimeError as error:
+        raise _BrokenCopy(str(error).splitlines()[0]) from None
+    for first, second in zip(jax.tree_util.tree_leaves(output), again, strict=True):
+        if not np.array_equal(np.asarray(first), np.asarray(second), equal_nan=True):
+            raise _BrokenCopy("the copy loaded back computes something else")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    temporary = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+    with open(temporary, "wb") as file:
+        pickle.dump((payload, out_tree, targets), file, pickle.HIGHEST_PROTOCOL)
+    os.replace(temporary, path)  # atomic: a reader sees the whole file or none
+    return output
+
+
+_compiles = threading.local()
+_listening: list[bool] = []
+
+
+def _on_event(event: str, **_: Any) -> None:
+    """JAX's monitoring events: note, per thread, a compile answered by the persistent cache."""
+    if event == "/jax/compilation_cache/cache_hits":
+        _compiles.hit = True
+
+
+def clear_programs() -> None:
+    """Drop every compiled program held in this process: JAX's caches and the programs loaded
+    from the :func:`program_store`."""
+    import jax
+
+    for program in list(_PROGRAMS):
+        program._loaded.clear()
+    jax.clear_caches()
+
+
+_devices: list[frozenset] = []
+
+
+def _default_devices() -> frozenset:
+    if not _devices:
+        import jax
+
+        _devices.append(frozenset(jax.devices()[:1]))
+    return _devices[0]
+
+
+_environments: list[str] = []
+
+
+def _environment() -> str:
+    """What a stored program depends on besides its own call: the package's source, JAX and
+    XLA (versions, flags, options, the tracing configuration) and this machine's CPU."""
+    if not _environments:
+        import jax
+        import jaxlib
+        from jax._src import config
+
+        source = hashlib.sha256()
+        package = os.path.dirname(os.path.abspath(__file__))
+        for root, folders, files in os.walk(package):
+            folders.sort()
+            for name in sorted(files):
+                if name.endswith(".py"):
+                    with open(os.path.join(root, name), "rb") as file:
+                        source.update(name.encode() + b"\0" + file.read())
+        context = [
+            type(v).__name__ if " at 0x" in repr(v) else repr(v) for v in config.trace_context()
+        ]
+        device = jax.devices()[0]
+        _environments.append(
+            repr(
+                (
+                    STORE_FORMAT,
+                    source.hexdigest(),
+                    jax.__version__,
+                    jaxlib.__version__,
+                    device.platform,
+                    device.device_kind,
+                    device.client.platform_version,
+                    len(jax.devices()),
+                    COMPILER_OPTIONS,
+                    os.environ.get("XLA_FLAGS", ""),
+                    context,
+                    _cpu(),
+                )
+            )
+        )
+    return _environments[0]
+
+
+def _cpu() -> str:
+    """This machine's processor and its instruction-set flags (XLA's CPU code is compiled for
+    them): a stored program is never loaded on another kind of machine sharing the store."""
+    try:
+        with open("/proc/cpuinfo") as file:
+            lines = [line for line in file if line.startswith(("model name", "flags", "Features"))]
+        return hashlib.sha256("".join(sorted(set(lines))).encode()).hexdigest()
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}"
+
+
+_OFF = {"0", "off", "false", "no"}
+
+
+def _jax_cache_dir() -> str | None:
+    import jax
+
+    return getattr(jax.config, "jax_compilation_cache_dir", None)
+
+
+def program_store() -> str | None:
+    """Where the package's compiled programs are kept between processes, or ``None``.
+
+    JAX's persistent compilation cache saves the compile, but a process still traces and
+    lowers each program before the cache can answer (2-3 s of a 264-case run with a warm
+    cache). The store keeps each compiled program (``jax.experimental.serialize_executable``)
+    under a key of what JAX would trace it from: the call's argument types and static values,
+    the package's source, the versions and flags of JAX and XLA, and the machine's CPU. It
+    lives in ``programs/`` of JAX's persistent cache directory and is on whenever that cache is
+    (``SOSTIAE_JAX_CACHE_DIR``), on the CPU backend (where the round trip was checked);
+    ``SOSTIAE_JAX_PROGRAM_STORE=0`` turns it off alone. Like JAX's cache it loads what it
+    finds there: keep the directory your own.
+
+    A program is stored only after a copy loaded back from its bytes has given the call's own
+    outputs (:func:`_store`). After a change to the package every program is compiled once
+    again, also where JAX's cache still has it: an executable loaded from that cache cannot be
+    stored, so the program is compiled anew under :data:`STORE_VARIANT`.
+    """
+    import jax
+
+    cache = _jax_cache_dir()
+    switch = os.environ.get("SOSTIAE_JAX_PROGRAM_STORE", "1").strip().lower()
+    if not cache or switch in _OFF or jax.default_backend() != "cpu":
+        return None
+    return os.path.join(cache, "programs")
 
 
 def configure_jax() -> None:
@@ -97,6 +385,9 @@ def configure_jax() -> None:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    if not _listening:
+        jax.monitoring.register_event_listener(_on_event)
+        _listening.append(True)
     cache = os.environ.get(
         "SOSTIAE_JAX_CACHE_DIR",
         os.path.join(os.path.expanduser("~"), ".cache", "sostiae-jax", "xla"),
@@ -154,11 +445,8 @@ def relieve_map_pressure() -> bool:
     if count < MAP_FRACTION * limit:
         return False
     import gc
-    import logging
 
-    import jax
-
-    jax.clear_caches()
+    clear_programs()
     gc.collect()
     logging.getLogger("sostiae_jax.runner").info(
         "%d of %d memory maps in use: cleared JAX's compiled programs", count, limit

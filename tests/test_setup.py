@@ -1,6 +1,7 @@
 """The process-level set-up (sostiae_jax._setup): the package's jit with its compiler options,
 and the guard against XLA's memory maps (relieve_map_pressure)."""
 
+import os
 import sys
 
 import numpy as np
@@ -89,3 +90,183 @@ def test_a_program_called_under_a_trace_runs_as_part_of_its_caller():
     # on constants inside the user's jit: no tracer among the arguments, still under a trace
     assert float(jax.jit(lambda: program(x, power=3))()) == 36.0  # x: a concrete array
     assert program._cache_size() == 1  # the traced calls went to the plain twin
+
+
+# The program store: compiled programs kept between processes (_setup.program_store).
+
+_STORED_PROGRAM = """
+import json, sys
+import jax.numpy as jnp
+import numpy as np
+from sostiae_jax import _setup
+
+
+def solve(a, b, shift):
+    return jnp.linalg.solve(a + shift * jnp.eye(3), b)  # a LAPACK custom call
+
+
+program = _setup.jit(solve, static_argnames=("shift",))
+lowered = []
+real = program.top
+
+
+class Counting:
+    def lower(self, *args, **kwargs):
+        lowered.append(True)
+        return real.lower(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(real, name)
+
+
+program.top = Counting()
+a = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]])
+x = np.asarray(program(a, np.array([1.0, 2.0, 3.0]), shift=0.5))
+print(json.dumps({"lowered": len(lowered), "x": x.tolist()}))
+"""
+
+
+def test_a_program_stored_by_one_process_runs_in_the_next_without_tracing(tmp_path):
+    """The second process loads the compiled program: it lowers nothing and gets the same
+    solution, NumPy's. The program calls LAPACK, whose kernels jaxlib binds only when it lowers
+    a program that needs them: without _prepare_targets the second process crashes."""
+    import json
+    import subprocess
+
+    env = {**os.environ, "SOSTIAE_JAX_CACHE_DIR": str(tmp_path), "JAX_PLATFORMS": "cpu"}
+    env.pop("SOSTIAE_JAX_PROGRAM_STORE", None)
+    runs = []
+    for _ in range(2):
+        done = subprocess.run(
+            [sys.executable, "-c", _STORED_PROGRAM], env=env, capture_output=True, text=True
+        )
+        assert done.returncode == 0, done.stderr[-2000:]
+        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    a = np.array([[4.5, 1.0, 0.0], [1.0, 3.5, 1.0], [0.0, 1.0, 2.5]])
+    expected = np.linalg.solve(a, [1.0, 2.0, 3.0])
+    assert runs[0]["lowered"] == 1 and runs[1]["lowered"] == 0
+    np.testing.assert_allclose(runs[0]["x"], expected, rtol=1e-14)
+    assert runs[1]["x"] == runs[0]["x"]
+    assert len(list((tmp_path / "programs").glob("*.program"))) == 1
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch):
+    """A fresh store for programs made in the test (JAX's own cache is left as it is)."""
+    monkeypatch.setattr(_setup, "program_store", lambda: str(tmp_path))
+    return tmp_path
+
+
+def _stored(store):
+    return sorted(path.name for path in store.glob("*.program"))
+
+
+def test_each_distinct_call_signature_is_a_program_of_its_own(store):
+    import jax.numpy as jnp
+
+    @_setup.jit(static_argnames=("power",))
+    def program(x, power):
+        return jnp.sum(x**power)
+
+    assert float(program(np.arange(3.0), power=2)) == 5.0
+    assert float(program(np.arange(3.0) + 1.0, power=2)) == 14.0  # same program
+    assert len(_stored(store)) == 1
+    assert float(program(np.arange(4.0), power=2)) == 14.0  # another shape
+    assert float(program(np.arange(3.0), power=3)) == 9.0  # another static value
+    assert float(program(np.arange(3, dtype=np.int32), power=2)) == 5  # another dtype
+    assert len(_stored(store)) == 4
+    program._loaded.clear()  # as a new process: every call is loaded, none compiled
+    program.top = None  # a lowering would fail
+    assert float(program(np.arange(3.0) + 2.0, power=2)) == 29.0
+    assert float(program(np.arange(3, dtype=np.int32), power=2)) == 5
+
+
+def test_a_damaged_stored_program_is_compiled_again_and_replaced(store):
+    @_setup.jit
+    def program(x):
+        return 3.0 * x
+
+    assert float(program(2.0)) == 6.0
+    (path,) = store.glob("*.program")
+    path.write_bytes(b"not a program")
+    program._loaded.clear()
+    assert float(program(2.0)) == 6.0
+    assert path.read_bytes() != b"not a program"
+    program._loaded.clear()
+    program.top = None
+    assert float(program(5.0)) == 15.0  # the rewritten one loads
+
+
+def test_a_copy_that_does_not_compute_the_same_is_not_stored(store, monkeypatch):
+    """The round trip is checked on the call's own arguments before anything is written."""
+    from jax.experimental import serialize_executable
+
+    @_setup.jit
+    def program(x):
+        return x + 1.0
+
+    monkeypatch.setattr(serialize_executable, "deserialize_and_load", lambda *a: lambda x: x)
+    assert float(program(1.0)) == 2.0 and float(program(4.0)) == 5.0
+    assert _stored(store) == []
+
+
+def test_a_compile_answered_by_jaxs_cache_is_done_again_for_the_store(store, monkeypatch):
+    """An executable JAX loaded from its persistent cache does not serialise whole (jax
+    0.10.2), so after a cache hit the program is compiled once more, under STORE_VARIANT."""
+    import jax
+
+    calls = []
+    real = jax.stages.Lowered.compile
+
+    def compile(self, compiler_options=None, **kwargs):
+        calls.append(compiler_options)
+        if compiler_options is None:
+            _setup._on_event("/jax/compilation_cache/cache_hits")  # as JAX reports a hit
+        return real(self, compiler_options, **kwargs)
+
+    monkeypatch.setattr(jax.stages.Lowered, "compile", compile)
+
+    @_setup.jit
+    def program(x):
+        return x * x
+
+    assert float(program(3.0)) == 9.0
+    assert calls == [None, _setup.STORE_VARIANT] and len(_stored(store)) == 1
+
+
+def test_a_static_argument_without_a_stable_name_is_compiled_in_each_process(store):
+    class Opaque:  # its repr carries its address: no name that another process could share
+        def __hash__(self):
+            return 0
+
+        def __eq__(self, other):
+            return isinstance(other, Opaque)
+
+    @_setup.jit(static_argnames=("tag",))
+    def program(x, tag):
+        return x - 1.0
+
+    assert float(program(1.0, tag=Opaque())) == 0.0
+    assert _stored(store) == []
+
+
+def test_the_store_follows_jaxs_cache_and_can_be_turned_off(monkeypatch, tmp_path):
+    monkeypatch.setattr(_setup, "_jax_cache_dir", lambda: str(tmp_path))
+    monkeypatch.delenv("SOSTIAE_JAX_PROGRAM_STORE", raising=False)
+    assert _setup.program_store() == os.path.join(str(tmp_path), "programs")
+    monkeypatch.setenv("SOSTIAE_JAX_PROGRAM_STORE", "0")
+    assert _setup.program_store() is None
+    monkeypatch.delenv("SOSTIAE_JAX_PROGRAM_STORE")
+    monkeypatch.setattr(_setup, "_jax_cache_dir", lambda: None)
+    assert _setup.program_store() is None
+
+
+def test_clearing_the_programs_drops_those_loaded_from_the_store(store):
+    @_setup.jit
+    def program(x):
+        return x / 2.0
+
+    assert float(program(4.0)) == 2.0 and program._cache_size() == 1
+    _setup.clear_programs()
+    assert program._cache_size() == 0
+    assert float(program(4.0)) == 2.0
