@@ -14,10 +14,9 @@ import dataclasses
 import math
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 
-from .batching import Chunk, Group, Member, target_on
+from .batching import Chunk, Group, Member, _put, target_on
 from .case import TuneOptions
 from .controller import frequency_response, high_frequency_gain, law_for
 from .interrupt import check
@@ -207,7 +206,7 @@ def _group_runs(group: Group, gains: np.ndarray):
     check()
     batch = group.report
     spec = batch.spec._replace(use_load=False, use_u=False, use_freq=False, use_noise=False)
-    y, u, y_load = simulate_runs(batch.arrays, jnp.asarray(gains), spec)
+    y, u, y_load = simulate_runs(batch.arrays, _put(gains), spec)
     return np.asarray(y), np.asarray(u), np.asarray(y_load)
 
 

@@ -29,10 +29,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from .batching import Chunk, Group
+from .batching import Chunk, Group, _put
 from .case import TuneOptions
 from .gauss_newton import aggregate, gauss_newton_step, linearise_step, projected_gauss_newton
 from .interrupt import check
@@ -91,7 +90,7 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     check()
     for group in chunk.groups:
         batch = group.batch(role)
-        lane_theta = jnp.asarray(theta[:, _lane_problems(group)])
+        lane_theta = _put(theta[:, _lane_problems(group)])
         values.append(np.asarray(objective(batch.arrays, lane_theta, batch.spec)).reshape(-1))
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
 
@@ -168,8 +167,8 @@ def refine(
     compacted: list[_Compacted] = []
 
     if members is None:  # single-lane problems of one group: the step is computed on device
-        device_weights = jnp.asarray(tiled[0][0])
-        device_quadratic = None if tiled[0][1] is None else jnp.asarray(tiled[0][1])
+        device_weights = _put(tiled[0][0])
+        device_quadratic = None if tiled[0][1] is None else _put(tiled[0][1])
 
     def evaluate_all(flat: np.ndarray):
         current = flat.reshape(points, chunk.size, 3)
@@ -177,7 +176,7 @@ def refine(
             batch = chunk.groups[0].batch(role)
             f, step = linearise_step(
                 batch.arrays,
-                jnp.asarray(current),
+                _put(current),
                 batch.spec,
                 device_weights,
                 device_quadratic,
@@ -189,7 +188,7 @@ def refine(
         models = []
         for group, (weights, quadratic) in zip(chunk.groups, tiled, strict=True):
             batch = group.batch(role)
-            lane_theta = jnp.asarray(current[:, _lane_problems(group)])
+            lane_theta = _put(current[:, _lane_problems(group)])
             lin = linearise(batch.arrays, lane_theta, batch.spec)
             models.append((lin, weights, quadratic))
         f_lanes = np.concatenate([np.asarray(lin.f).reshape(-1) for lin, _, _ in models])
@@ -211,7 +210,7 @@ def refine(
         batch = chunk.groups[0].batch(role)
         f_part, step_part = linearise_step(
             part.arrays,
-            jnp.asarray(flat[part.lanes][None]),
+            _put(flat[part.lanes][None]),
             batch.spec,
             part.weights,
             part.quadratic,
