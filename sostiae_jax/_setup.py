@@ -155,7 +155,7 @@ class _Program:
     ) -> tuple[Any, Any]:
         """``(program, output)``: the compiled program of ``key`` from the store (output
         ``None``), else lowered and compiled as ``jax.jit`` would (through JAX's persistent
-        cache), stored if it can be (:func:`_store`, which gives the call's output)."""
+        cache) and stored if it can be (:func:`_store`: then the output of this call)."""
         from jax.experimental import serialize_executable
 
         tree, types, statics = key
@@ -174,24 +174,15 @@ class _Program:
         except Exception as error:  # noqa: BLE001 (a stale or damaged file: compile again)
             _log.debug("stored program %s not loaded: %s", path, error)
         lowered = self.top.lower(*args, **kwargs)
-        _compiles.hit = False
-        compiled = lowered.compile()
-        if not _compiles.hit:
-            try:
-                return compiled, _store(path, compiled, lowered, tree, dynamic)
-            except _BrokenCopy as error:  # e.g. an executable JAX had loaded before
-                _log.debug("program %s not stored: %s", path, error)
-            except Exception as error:  # noqa: BLE001 (not storable: the next process compiles)
-                _log.debug("program %s not stored: %s", path, error)
+        compiled, fresh = _compile(lowered, None)
+        storable = compiled
+        if not fresh:  # JAX's cache (or its memory) answered: not storable, see _store
+            storable, fresh = _compile(lowered, STORE_VARIANT)
+            if not fresh:
                 return compiled, None
-        # JAX's cache answered: compile once more, under a key that cache does not have
-        _compiles.hit = False
-        fresh = lowered.compile(compiler_options=STORE_VARIANT)
-        if _compiles.hit:
-            return compiled, None
         try:
-            return fresh, _store(path, fresh, lowered, tree, dynamic)
-        except Exception as error:  # noqa: BLE001
+            return _store(path, storable, lowered, tree, dynamic)
+        except Exception as error:  # noqa: BLE001 (not storable: the next process compiles)
             _log.debug("program %s not stored: %s", path, error)
             return compiled, None
 
@@ -221,47 +212,53 @@ def _prepare_targets(targets: list[str]) -> None:
         linalg.initialize_lapack()
 
 
+def _compile(lowered: Any, options: dict[str, Any] | None) -> tuple[Any, bool]:
+    """``(lowered.compile(options), fresh)``: fresh if XLA compiled it just now, not JAX's
+    persistent cache or its in-memory one (as JAX's monitoring events tell)."""
+    _compiles.hit = _compiles.backend = False
+    compiled = lowered.compile(compiler_options=options)
+    return compiled, _compiles.backend and not _compiles.hit
+
+
 def _store(path: str, compiled: Any, lowered: Any, tree: Any, dynamic: tuple[tuple, dict]):
-    """Write ``compiled`` to ``path`` if a copy loaded back from its bytes gives the same
-    outputs on the call's arguments ``dynamic``; returns those outputs.
+    """Write ``compiled`` to ``path`` and return ``(copy, output)``: the program loaded back
+    from those bytes and its outputs on the call's arguments ``dynamic`` (so that a copy that
+    does not run is never written, at the price of one load).
 
     XLA's CPU executables do not always survive the round trip: one that JAX loaded from its
-    persistent cache serialises without the code of its kernels (the copy fails with
-    ``NOT_FOUND: Function ... not found``, jax 0.10.2). Such compiles are not offered here
-    (JAX reports its cache hits, :func:`_on_event`), and the check catches any other."""
+    persistent cache serialises without the code of its kernels (its copy fails with
+    ``NOT_FOUND: Function ... not found``, jax 0.10.2). Only programs that XLA has just
+    compiled are offered here (:func:`_compile`); running the copy catches any other."""
     import jax
-    import numpy as np
     from jax.experimental import serialize_executable
 
     targets = sorted(set(_CUSTOM_CALL.findall(lowered.as_text())))
     _prepare_targets(targets)  # refuses a target that a new process might not have ready
     payload, _, out_tree = serialize_executable.serialize(compiled)
     copy = serialize_executable.deserialize_and_load(payload, tree, out_tree)
-    output = compiled(*dynamic[0], **dynamic[1])
     try:
-        again = jax.tree_util.tree_leaves(copy(*dynamic[0], **dynamic[1]))
-        again = [np.asarray(leaf) for leaf in again]  # a missing kernel raises here
-    except jax.errors.JaxRuntimeError as error:
+        output = jax.block_until_ready(copy(*dynamic[0], **dynamic[1]))
+    except jax.errors.JaxRuntimeError as error:  # a missing kernel raises here
         raise _BrokenCopy(str(error).splitlines()[0]) from None
-    for first, second in zip(jax.tree_util.tree_leaves(output), again, strict=True):
-        if not np.array_equal(np.asarray(first), np.asarray(second), equal_nan=True):
-            raise _BrokenCopy("the copy loaded back computes something else")
     os.makedirs(os.path.dirname(path), exist_ok=True)
     temporary = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
     with open(temporary, "wb") as file:
         pickle.dump((payload, out_tree, targets), file, pickle.HIGHEST_PROTOCOL)
     os.replace(temporary, path)  # atomic: a reader sees the whole file or none
-    return output
+    return copy, output
 
 
 _compiles = threading.local()
 _listening: list[bool] = []
 
 
-def _on_event(event: str, **_: Any) -> None:
-    """JAX's monitoring events: note, per thread, a compile answered by the persistent cache."""
+def _on_event(event: str, *_: Any, **__: Any) -> None:
+    """JAX's monitoring events: note, per thread, a compile answered by the persistent cache
+    and one that reached XLA (or that cache)."""
     if event == "/jax/compilation_cache/cache_hits":
         _compiles.hit = True
+    elif event == "/jax/core/compile/backend_compile_duration":
+        _compiles.backend = True
 
 
 def clear_programs() -> None:
@@ -387,6 +384,7 @@ def configure_jax() -> None:
     jax.config.update("jax_enable_x64", True)
     if not _listening:
         jax.monitoring.register_event_listener(_on_event)
+        jax.monitoring.register_event_duration_secs_listener(_on_event)
         _listening.append(True)
     cache = os.environ.get(
         "SOSTIAE_JAX_CACHE_DIR",

@@ -197,17 +197,44 @@ def test_a_damaged_stored_program_is_compiled_again_and_replaced(store):
     assert float(program(5.0)) == 15.0  # the rewritten one loads
 
 
-def test_a_copy_that_does_not_compute_the_same_is_not_stored(store, monkeypatch):
-    """The round trip is checked on the call's own arguments before anything is written."""
+def test_a_copy_that_does_not_run_is_not_stored_and_the_call_still_gets_its_value(
+    store, monkeypatch
+):
+    """The copy loaded back from the bytes runs the call before anything is written; one that
+    fails as XLA's incomplete copies do (NOT_FOUND at run time) leaves the store empty."""
+    import jax
     from jax.experimental import serialize_executable
+
+    def broken(*_):
+        def run(*__):
+            raise jax.errors.JaxRuntimeError("NOT_FOUND: Function wrapped_iota not found")
+
+        return run
 
     @_setup.jit
     def program(x):
         return x + 1.0
 
-    monkeypatch.setattr(serialize_executable, "deserialize_and_load", lambda *a: lambda x: x)
+    monkeypatch.setattr(serialize_executable, "deserialize_and_load", broken)
     assert float(program(1.0)) == 2.0 and float(program(4.0)) == 5.0
     assert _stored(store) == []
+
+
+def test_a_program_jax_already_holds_is_compiled_again_for_the_store(store, monkeypatch):
+    """Compiled before the store was on (JAX's in-memory cache may answer the next compile
+    without XLA): the store still gets a program of its own, and it loads."""
+
+    @_setup.jit
+    def program(x):
+        return x * 4.0
+
+    monkeypatch.setattr(_setup, "program_store", lambda: None)
+    assert float(program(2.0)) == 8.0
+    monkeypatch.setattr(_setup, "program_store", lambda: str(store))
+    assert float(program(3.0)) == 12.0 and len(_stored(store)) == 1
+    program._loaded.clear()
+    program.top = None
+    assert float(program(5.0)) == 20.0
 
 
 def test_a_compile_answered_by_jaxs_cache_is_done_again_for_the_store(store, monkeypatch):
