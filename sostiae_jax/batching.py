@@ -8,7 +8,7 @@ reporting): the jitted arrays, the static :class:`~sostiae_jax.objective.KernelS
 Gauss-Newton model's weights.
 
 Padding rules (so that few programs are compiled): problems to a power of two up to 64 and to
-a multiple of 64 beyond (padded with copies of the first), lanes of a group likewise, the plant
+a multiple of 32 beyond (padded with copies of the first), lanes of a group likewise, the plant
 order to a multiple of 4 (decoupled states), the search grid to a multiple of 64 steps and the
 reporting grid to 256, the delay line to a power of two. :func:`plan_chunks` orders problems by
 simulator, options and grid length before cutting chunks, so that short grids are not padded to
@@ -239,10 +239,18 @@ def _bucket(value: int, step: int) -> int:
     return max(step, int(math.ceil(value / step)) * step)
 
 
+#: Batches of more than 64 problems are padded to a multiple of this.
+BATCH_STEP = 32
+
+
 def _batch_size(count: int) -> int:
-    """Padded batch size: a power of two up to 64, then a multiple of 64 (few shapes to
-    compile, little padding: 264 cases run as one batch of 320)."""
-    return _pow2(count) if count <= 64 else _bucket(count, 64)
+    """Padded batch size: a power of two up to 64, then a multiple of :data:`BATCH_STEP` (few
+    shapes to compile, little padding: 264 cases run as one batch of 288). Padding lanes are
+    simulated like the others: multiples of 32 instead of 64 took the 264-case grid's second
+    call from 4.11-4.23 s to 3.41-4.07 s, identical objectives (2026-12-15,
+    ``benchmarks/README.md``); a chunk's lane count only matters for its last, partial chunk,
+    so big runs compile no more programs."""
+    return _pow2(count) if count <= 64 else _bucket(count, BATCH_STEP)
 
 
 def _pow2(value: int) -> int:
