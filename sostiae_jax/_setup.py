@@ -102,6 +102,9 @@ class _Program:
         except ImportError:  # a JAX without it: tracer arguments are still caught
             trace_state_clean = _clean
         self._clean = trace_state_clean
+        from jax._src.config import trace_context
+
+        self._context = trace_context  # the configuration that tracing depends on, as jit keys it
         static = kwargs.get("static_argnames", ())
         self._static = (static,) if isinstance(static, str) else tuple(static)
         names = list(inspect.signature(function).parameters)
@@ -134,8 +137,9 @@ class _Program:
 
     def _key(self, args: tuple, kwargs: dict) -> tuple[Any, tuple[tuple, dict]]:
         """``(key, (dynamic args, dynamic kwargs))``: the key names the compiled program of this
-        call (the dynamic arguments' tree and types, the static ones' values), as ``jax.jit``
-        would; the dynamic arguments are what that program is called with."""
+        call (the dynamic arguments' tree and types, the static ones' values, JAX's tracing
+        configuration), as ``jax.jit`` would; the dynamic arguments are what that program is
+        called with."""
         import jax
 
         statics = tuple((i, a) for i, a in enumerate(args) if i in self._static_positions)
@@ -148,7 +152,7 @@ class _Program:
             if isinstance(leaf, jax.Array) and leaf.sharding.device_set != _default_devices():
                 raise _Unkeyed  # placed by the caller: leave the placement to jax.jit
             types.append(jax.typeof(leaf))
-        return (tree, tuple(types), statics), (dynamic_args, dynamic_kwargs)
+        return (tree, tuple(types), statics, self._context()), (dynamic_args, dynamic_kwargs)
 
     def _load_or_compile(
         self, store: str, key: Any, args: tuple, kwargs: dict, dynamic: tuple[tuple, dict]
@@ -158,8 +162,9 @@ class _Program:
         cache) and stored if it can be (:func:`_store`: then the output of this call)."""
         from jax.experimental import serialize_executable
 
-        tree, types, statics = key
-        name = repr((self._name, str(tree), [repr(t) for t in types], statics))
+        tree, types, statics, context = key
+        settings = [type(v).__name__ if " at 0x" in repr(v) else repr(v) for v in context]
+        name = repr((self._name, str(tree), [repr(t) for t in types], statics, settings))
         if " at 0x" in name:  # a static argument or a pytree node without a stable repr
             return self.top.lower(*args, **kwargs).compile(), None
         digest = hashlib.sha256(f"{_environment()}|{name}".encode()).hexdigest()
@@ -286,12 +291,12 @@ _environments: list[str] = []
 
 
 def _environment() -> str:
-    """What a stored program depends on besides its own call: the package's source, JAX and
-    XLA (versions, flags, options, the tracing configuration) and this machine's CPU."""
+    """What a stored program depends on besides its own call (and the tracing configuration,
+    part of the call's key): the package's source, JAX and XLA (versions, flags, options) and
+    this machine's CPU, all fixed for a process."""
     if not _environments:
         import jax
         import jaxlib
-        from jax._src import config
 
         source = hashlib.sha256()
         package = os.path.dirname(os.path.abspath(__file__))
@@ -301,9 +306,6 @@ def _environment() -> str:
                 if name.endswith(".py"):
                     with open(os.path.join(root, name), "rb") as file:
                         source.update(name.encode() + b"\0" + file.read())
-        context = [
-            type(v).__name__ if " at 0x" in repr(v) else repr(v) for v in config.trace_context()
-        ]
         device = jax.devices()[0]
         _environments.append(
             repr(
@@ -318,7 +320,6 @@ def _environment() -> str:
                     len(jax.devices()),
                     COMPILER_OPTIONS,
                     os.environ.get("XLA_FLAGS", ""),
-                    context,
                     _cpu(),
                 )
             )

@@ -297,3 +297,20 @@ def test_clearing_the_programs_drops_those_loaded_from_the_store(store):
     _setup.clear_programs()
     assert program._cache_size() == 0
     assert float(program(4.0)) == 2.0
+
+
+def test_a_program_follows_jaxs_tracing_configuration(store):
+    """The key holds JAX's tracing configuration, as jax.jit's does: a program traced under
+    one setting is not what a call under another gets (here rank promotion, which changes
+    whether the program traces at all)."""
+    import jax
+
+    @_setup.jit
+    def program(x, y):
+        return x + y
+
+    x, y = np.ones(3), np.ones((2, 3))
+    np.testing.assert_array_equal(program(x, y), np.full((2, 3), 2.0))
+    with jax.numpy_rank_promotion("raise"), pytest.raises(ValueError, match="rank"):
+        program(x, y)
+    assert len(_stored(store)) == 1
