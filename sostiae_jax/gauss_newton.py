@@ -328,6 +328,13 @@ def _device_step(
         links = jnp.asarray(chain)[None] & l1[:, :-1] & l1[:, 1:]
         alphas = jnp.asarray(MODEL_ALPHAS, e.dtype)
 
+    if chain is None:  # IRLS, tile by tile (see IRLS_TILE)
+        parts = (e, jnp.swapaxes(jac, 0, 1), weights, quadratic, free)
+        tiled = _lane_tiles(parts, IRLS_TILE)
+        d = jax.lax.map(lambda tile: _irls_lanes(*tile, inner), tiled)
+        d = d.reshape(-1, 3)[:count]
+        return jnp.where(jnp.isfinite(d), d, -g)
+
     def along(d):
         d = d.astype(e.dtype)
         return jac[0] * d[:, :1] + jac[1] * d[:, 1:2] + jac[2] * d[:, 2:]
@@ -344,16 +351,8 @@ def _device_step(
         if quadratic is not None:
             omega = jnp.where(quadratic, 2.0 * weights, omega)
         slope = omega * r  # the trapezoid gradient's coefficient (w sign(r) on L1 rows)
-        # IRLS: one fused pass over the model rows. The Newton pass below sums the same
-        # majoriser and gradient one reduction per entry: stacked there they cost 136-141 ->
-        # 154-168 ms per iteration, and summed that way here a lane's result came to depend on
-        # its batch (1/(s+1)^3 Kp 3e-5 apart alone and in a batch of three, test_api)
-        if chain is None:
-            products = [omega * jac[i] * jac[j] for i, j in _PAIRS] + [
-                slope * jac[i] for i in range(3)
-            ]
-            sums = jnp.sum(jnp.stack(products), axis=-1).astype(theta.dtype)  # (9, K)
-            return d + _solve(_assemble(sums[:6]), sums[6:].T, free, xp=jnp)
+        # one reduction per entry (stacked, as in _irls_lanes, they cost 136-141 -> 154-168 ms
+        # per iteration)
         crossing, correction = segment_model(r, jac, weights, links)
         majoriser = [jnp.sum(omega * jac[i] * jac[j], -1) for i, j in _PAIRS]
         gradient = [jnp.sum(slope * jac[i], -1) for i in range(3)]
@@ -379,6 +378,50 @@ def _device_step(
 
     d = jax.lax.fori_loop(0, inner, body, jnp.zeros_like(theta))
     return jnp.where(jnp.isfinite(d), d, -g)
+
+
+#: The IRLS step runs over tiles of this many lanes (``jax.lax.map``), each through all its
+#: reweighted solves while its rows are in cache: 12-18 -> 8-11 ms per refinement step of 864
+#: lanes x 257 rows, bit-identical (each lane's sums are the same row reductions whatever the
+#: tile); tiles of 8 ran as fast, the Newton step gains nothing (``benchmarks/README.md``).
+IRLS_TILE = 32
+
+
+def _lane_tiles(parts, tile: int):
+    """Lane-major arrays (lanes first; ``None`` passes through) cut into ``(tiles, tile,
+    ...)``, the last tile padded with copies of the first lane."""
+    count = next(x for x in parts if x is not None).shape[0]
+    pad = -count % tile
+
+    def cut(x):
+        if pad:
+            x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)])
+        return x.reshape((-1, tile) + x.shape[1:])
+
+    return tuple(None if x is None else cut(x) for x in parts)
+
+
+def _irls_lanes(e, jac, weights, quadratic, free, inner: int):
+    """``inner`` IRLS solves for lanes ``e (K, n)``, ``jac (K, 3, n)``, ``weights`` and
+    ``quadratic`` (or ``None``) ``(K, n)``, ``free (K, 3)``: the step ``(K, 3)`` from 0."""
+    jac = jnp.swapaxes(jac, 0, 1)
+    floor = jnp.asarray(IRLS_FLOOR, e.dtype)
+
+    def body(_, d):
+        d_model = d.astype(e.dtype)
+        r = e + (jac[0] * d_model[:, :1] + jac[1] * d_model[:, 1:2] + jac[2] * d_model[:, 2:])
+        omega = weights / jnp.maximum(jnp.abs(r), floor)
+        if quadratic is not None:
+            omega = jnp.where(quadratic, 2.0 * weights, omega)
+        slope = omega * r
+        # one fused pass over the rows: summed one reduction per entry (as the Newton step
+        # does) a lane's result came to depend on its batch (1/(s+1)^3 Kp 3e-5 apart alone
+        # and in a batch of three, test_api)
+        products = [omega * jac[i] * jac[j] for i, j in _PAIRS] + [slope * jac[i] for i in range(3)]
+        sums = jnp.sum(jnp.stack(products), axis=-1).astype(free.dtype)  # (9, K)
+        return d + _solve(_assemble(sums[:6]), sums[6:].T, free, xp=jnp)
+
+    return jax.lax.fori_loop(0, inner, body, jnp.zeros_like(free))
 
 
 def model_chain(spec: KernelSpec, rows: int, frequencies: int) -> np.ndarray:
