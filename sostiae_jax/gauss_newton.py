@@ -331,7 +331,7 @@ def _device_step(
     if chain is None:  # IRLS, tile by tile (see IRLS_TILE)
         parts = (e, jnp.swapaxes(jac, 0, 1), weights, quadratic, free)
         tiled = _lane_tiles(parts, IRLS_TILE)
-        d = jax.lax.map(lambda tile: _irls_lanes(*tile, inner), tiled)
+        d = jax.lax.map(lambda tile: _irls_lanes(tile, inner), tiled)
         d = d.reshape(-1, 3)[:count]
         return jnp.where(jnp.isfinite(d), d, -g)
 
@@ -401,9 +401,10 @@ def _lane_tiles(parts, tile: int):
     return tuple(None if x is None else cut(x) for x in parts)
 
 
-def _irls_lanes(e, jac, weights, quadratic, free, inner: int):
-    """``inner`` IRLS solves for lanes ``e (K, n)``, ``jac (K, 3, n)``, ``weights`` and
-    ``quadratic`` (or ``None``) ``(K, n)``, ``free (K, 3)``: the step ``(K, 3)`` from 0."""
+def _irls_lanes(tile, inner: int):
+    """``inner`` IRLS solves for the lanes of ``tile = (e (K, n), jac (K, 3, n), weights (K,
+    n), quadratic (K, n) or None, free (K, 3))``: the step ``(K, 3)`` from 0."""
+    e, jac, weights, quadratic, free = tile
     jac = jnp.swapaxes(jac, 0, 1)
     floor = jnp.asarray(IRLS_FLOOR, e.dtype)
 

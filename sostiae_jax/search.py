@@ -47,8 +47,14 @@ __all__ = [
     "search_chunk",
 ]
 
-#: Relative gain below which a polish iteration counts as no progress.
+#: Relative gain below which a polish iteration counts as no progress, and how many such
+#: tries in a row freeze a problem. The polish's Newton steps land within 1e-8 of the final
+#: objective in 3 iterations (median; 9 at the 90th percentile, the 264-case grid), so two
+#: tries settle it: with four, the tail was two more evaluations per problem and the second
+#: call 3.52 s against 3.05 s (medians of 5); 3 of the 264 objectives higher by 2.6e-6 at
+#: most, none lower (2026-12-15, ``benchmarks/README.md``).
 POLISH_TOLERANCE = 1e-9
+POLISH_PATIENCE = 2
 #: Basin hopping scatters points around the best by factors in [1/HOP_SPREAD, HOP_SPREAD].
 HOP_SPREAD = 8.0
 
@@ -95,28 +101,30 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
 
 
-#: Converged lanes are left out of the evaluations once the active ones fit in a quarter of
-#: those evaluated (a ladder of batch sizes: all, 1/4, 1/16, 1/64, at least 64, each at most
-#: half the one before: :func:`compaction_ladder`), so that a few slow lanes do not cost the
-#: whole batch (the polish's tail: 10 of 256 lanes still active after 55 iterations, measured
-#: on the paper's plants, benchmarks/README.md). Batches of 64
-#: lanes or fewer are never compacted: each size is one more compiled program (about 1 s),
-#: and the 264-case grid ran as fast with a floor of 64 as with 8 (5.5 s vs 5.75 s warm).
-#: Halves instead of quarters took that grid's second call from 4.7-5.2 s to 3.8-4.2 s but
-#: compile one more program per chunk shape (2-3 s each): more than they save in a fresh
-#: process and in sweeps over many horizons (2026-12-15, ``benchmarks/README.md``).
-COMPACTION = 4
+#: Converged lanes are left out of the evaluations once the active ones fit in half of those
+#: evaluated, then in a quarter, 1/16 and 1/64 (the divisors; a ladder of batch sizes, at least
+#: :data:`MIN_COMPACT`, each at most half the one before: :func:`compaction_ladder`), so that a
+#: few slow lanes do not cost the whole batch (the polish's tail: 10 of 256 lanes still active
+#: after 55 iterations, measured on the paper's plants, benchmarks/README.md). Each size is one
+#: more compiled program (1-3 s in a fresh process, loaded from the program store in about
+#: 0.1 s after that), so batches of 64 lanes or fewer are never compacted (the 264-case grid
+#: ran as fast with a floor of 64 as with 8: 5.5 s vs 5.75 s warm). The half step pays for its
+#: program: the 264-case grid's polish (288 lanes, still 129-213 active for three iterations)
+#: went 288 -> 72 lanes without it, and its second call took 3.13-3.52 s (min / median of 5)
+#: without against 2.96 / 2.98 s with it, objectives identical (2026-12-15,
+#: ``benchmarks/README.md``).
+COMPACTION = (2, 4, 16, 64)
 MIN_COMPACT = 64
 
 
 def compaction_ladder(total: int) -> list[int]:
-    """The batch sizes below ``total`` lanes that refine compacts to: ``total / COMPACTION^k``
-    for k = 1, 2, 3, at least :data:`MIN_COMPACT`, each at most half the size before it (a
-    level that saves less costs a compiled program for little: 320 lanes go to 80, not on to
-    64, which took 2.7 s to compile in a fresh process to save a fifth of a tail's steps)."""
+    """The batch sizes below ``total`` lanes that refine compacts to: ``total / k`` for the
+    divisors ``k`` of :data:`COMPACTION`, at least :data:`MIN_COMPACT`, each at most half the
+    size before it (a level that saves less costs a compiled program for little: 320 lanes go
+    to 160 and 80, not on to 64)."""
     ladder: list[int] = []
-    for k in range(1, 4):
-        size = max(MIN_COMPACT, -(-total // COMPACTION**k))
+    for divisor in COMPACTION:
+        size = max(MIN_COMPACT, -(-total // divisor))
         if size <= (ladder[-1] if ladder else total) // 2:
             ladder.append(size)
     return ladder
@@ -143,8 +151,10 @@ def refine(
     theta: np.ndarray,
     iterations: int,
     tolerance: float = 1e-10,
+    patience: int = 4,
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Projected Gauss-Newton from theta ``(G, P, 3)`` on the ``role`` grid.
+    """Projected Gauss-Newton from theta ``(G, P, 3)`` on the ``role`` grid (``tolerance``,
+    ``patience``: see :func:`~sostiae_jax.gauss_newton.projected_gauss_newton`).
 
     Returns ``(theta (G, P, 3), f (G, P), evaluations)``.
     """
@@ -225,7 +235,13 @@ def refine(
         return f, step
 
     flat, f, evaluations = projected_gauss_newton(
-        evaluate, theta.reshape(-1, 3), lower, upper, iterations, tolerance=tolerance
+        evaluate,
+        theta.reshape(-1, 3),
+        lower,
+        upper,
+        iterations,
+        patience=patience,
+        tolerance=tolerance,
     )
     return flat.reshape(theta.shape), f.reshape(points, chunk.size), evaluations
 
@@ -331,7 +347,12 @@ def search_chunk(chunk: Chunk, options: TuneOptions) -> SearchOutcome:
         any_stable = any_stable | stable_candidates(chunk, chosen[:, None, :])[:, 0]
     if options.polish_iterations > 0:
         polished, _, spent = refine(
-            chunk, "report", chosen[None], options.polish_iterations, POLISH_TOLERANCE
+            chunk,
+            "report",
+            chosen[None],
+            options.polish_iterations,
+            POLISH_TOLERANCE,
+            POLISH_PATIENCE,
         )
         evaluations += spent
         keep = stable_candidates(chunk, polished[0][:, None, :])[:, 0] | ~any_stable

@@ -83,9 +83,10 @@ def test_ms_limit_is_enforced_on_astroms_benchmark(paper_numbers):
 def test_the_compaction_ladder_halves_at_least_at_each_level():
     from sostiae_jax.search import compaction_ladder
 
-    assert compaction_ladder(320) == [80]  # 320 -> 80, not on to 64 (a compile for a fifth)
-    assert compaction_ladder(960) == [240, 64]
-    assert compaction_ladder(4096) == [1024, 256, 64]
+    assert compaction_ladder(320) == [160, 80]  # not on to 64 (a compile for a fifth)
+    assert compaction_ladder(288) == [144, 72]  # the 264-case grid's polish
+    assert compaction_ladder(960) == [480, 240, 64]
+    assert compaction_ladder(4096) == [2048, 1024, 256, 64]
     assert compaction_ladder(128) == [64] and compaction_ladder(100) == []
     for total in range(1, 5000, 7):
         ladder = compaction_ladder(total)
@@ -94,14 +95,13 @@ def test_the_compaction_ladder_halves_at_least_at_each_level():
 
 
 def test_compacting_converged_lanes_changes_no_result(monkeypatch):
-    # the refine/polish loop evaluates only active lanes once they fit a quarter of the batch;
+    # the refine/polish loop evaluates only active lanes once they fit half of the batch;
     # lanes are independent, so the gains must be those of evaluating every lane every time
     import sostiae_jax.search as search
 
     plants = [([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])]
-    monkeypatch.setattr(search, "COMPACTION", 10**9)  # never compact
+    monkeypatch.setattr(search, "COMPACTION", ())  # never compact
     full = sj.tune_batch(plants, ts=2.5, po=1.0)
-    monkeypatch.setattr(search, "COMPACTION", 4)
     monkeypatch.setattr(search, "MIN_COMPACT", 8)  # down to 8 of 256 refine lanes
     compacted = sj.tune_batch(plants, ts=2.5, po=1.0)
     for key in ("kp", "ki", "kd"):
