@@ -381,9 +381,10 @@ def _device_step(
 
 
 #: The IRLS step runs over tiles of this many lanes (``jax.lax.map``), each through all its
-#: reweighted solves while its rows are in cache: 12-18 -> 8-11 ms per refinement step of 864
-#: lanes x 257 rows, bit-identical (each lane's sums are the same row reductions whatever the
-#: tile); tiles of 8 ran as fast, the Newton step gains nothing (``benchmarks/README.md``).
+#: reweighted solves while its rows are in cache: a refinement evaluation of 864 lanes x 257
+#: rows (objective, linearisation and step) 32.5-33.8 -> 25.8-27.2 ms (minimum of 15,
+#: ``benchmarks/step_timing.py``, 2026-12-15), bit-identical (each lane's sums are the same
+#: row reductions whatever the tile); the Newton step gained nothing (``benchmarks/README.md``).
 IRLS_TILE = 32
 
 

@@ -50,9 +50,10 @@ __all__ = [
 #: Relative gain below which a polish iteration counts as no progress, and how many such
 #: tries in a row freeze a problem. The polish's Newton steps land within 1e-8 of the final
 #: objective in 3 iterations (median; 9 at the 90th percentile, the 264-case grid), so two
-#: tries settle it: with four, the tail was two more evaluations per problem and the second
-#: call 3.52 s against 3.05 s (medians of 5); 3 of the 264 objectives higher by 2.6e-6 at
-#: most, none lower (2026-12-15, ``benchmarks/README.md``).
+#: tries settle it: with four, the tail was two more evaluations per problem (polish
+#: lane-evaluations 2644 against 2027) and the grid's second call 2.89 s against 2.55 s
+#: (medians of 5, ``benchmarks/search_knobs.py``, 2026-12-15); 3 of the 264 objectives higher
+#: by 2.6e-6 at most, none lower.
 POLISH_TOLERANCE = 1e-9
 POLISH_PATIENCE = 2
 #: Basin hopping scatters points around the best by factors in [1/HOP_SPREAD, HOP_SPREAD].
@@ -110,9 +111,8 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
 #: 0.1 s after that), so batches of 64 lanes or fewer are never compacted (the 264-case grid
 #: ran as fast with a floor of 64 as with 8: 5.5 s vs 5.75 s warm). The half step pays for its
 #: program: the 264-case grid's polish (288 lanes, still 129-213 active for three iterations)
-#: went 288 -> 72 lanes without it, and its second call took 3.13-3.52 s (min / median of 5)
-#: without against 2.96 / 2.98 s with it, objectives identical (2026-12-15,
-#: ``benchmarks/README.md``).
+#: went 288 -> 72 lanes without it, and its second call took 2.89 s (median of 5) without
+#: against 2.69 s with it, objectives identical (``benchmarks/search_knobs.py``, 2026-12-15).
 COMPACTION = (2, 4, 16, 64)
 MIN_COMPACT = 64
 

@@ -1,0 +1,124 @@
+"""Search settings side by side in one process, alternating (issue 15).
+
+    python benchmarks/search_knobs.py \\
+        '{"search.COMPACTION": [4, 16, 64], "search.POLISH_PATIENCE": 4}' '{}' --repeat 5
+    python benchmarks/search_knobs.py '{}' '{"gauss_newton.IRLS_TILE": 8}' --set b
+
+Each argument is one configuration: a JSON object mapping ``module.NAME`` (a module of the
+package) to the value the constant takes for that configuration's runs (lists become tuples);
+``{}`` is the code as it stands. The configurations run one after another, ``--repeat`` rounds
+after a first (compiling) one, all in this process, so the VM's drift hits them alike; the
+script reports per configuration the minimum and median wall time and process CPU time of the
+second and later calls of ``tune_cases`` on set (a) or (b) of ``throughput.py``, the refinement's
+and the polish's evaluations (calls and lane-evaluations), and how its objectives compare with
+the first configuration's. Only constants that the package reads at call time take effect
+(those of :mod:`sostiae_jax.search` and :mod:`sostiae_jax.gauss_newton` do; a constant read at
+trace time changes programs, which each configuration then compiles in its first round).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+
+def _apply(config: dict) -> dict:
+    """Set the constants of ``config``; returns the previous values."""
+    previous = {}
+    for name, value in config.items():
+        module_name, _, attribute = name.rpartition(".")
+        if not module_name or not attribute:
+            raise SystemExit(f"configuration key {name!r}: use module.NAME, e.g. search.COMPACTION")
+        module = importlib.import_module(f"sostiae_jax.{module_name}")
+        if not hasattr(module, attribute):
+            raise SystemExit(
+                f"configuration key {name!r}: sostiae_jax.{module_name} has no {attribute}"
+            )
+        previous[name] = getattr(module, attribute)
+        setattr(module, attribute, tuple(value) if isinstance(value, list) else value)
+    return previous
+
+
+def _count_evaluations(counts: dict) -> None:
+    """Count the refinement's and the polish's evaluations into ``counts``."""
+    import sostiae_jax.search as search
+
+    original = search.projected_gauss_newton
+
+    def counted(evaluate, theta, lower, upper, iterations, patience=4, tolerance=1e-10):
+        role = "polish" if tolerance == search.POLISH_TOLERANCE else "refine"
+
+        def wrapped(flat, active):
+            calls, lanes = counts.get(role, (0, 0))
+            counts[role] = (calls + 1, lanes + int(np.sum(active)))
+            return evaluate(flat, active)
+
+        return original(
+            wrapped, theta, lower, upper, iterations, patience=patience, tolerance=tolerance
+        )
+
+    search.projected_gauss_newton = counted
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("configs", nargs="+", help="JSON objects of module.NAME: value")
+    parser.add_argument("--set", default="a", choices=["a", "b"])
+    parser.add_argument("--repeat", type=int, default=3, help="timed rounds (default 3)")
+    args = parser.parse_args()
+    configs = [json.loads(text) for text in args.configs]
+    import throughput
+
+    import sostiae_jax as sj
+
+    cases = throughput._cases(throughput.SETS[args.set][1]())
+    counts: dict = {}
+    _count_evaluations(counts)
+    wall: dict[int, list[float]] = {i: [] for i in range(len(configs))}
+    cpu: dict[int, list[float]] = {i: [] for i in range(len(configs))}
+    objectives, evaluations = {}, {}
+    for round_ in range(args.repeat + 1):
+        for i, config in enumerate(configs):
+            previous = _apply(config)
+            counts.clear()
+            start, start_cpu = time.perf_counter(), time.process_time()
+            results = sj.tune_cases(cases)
+            if round_:
+                wall[i].append(time.perf_counter() - start)
+                cpu[i].append(time.process_time() - start_cpu)
+            _apply(previous)
+            objectives[i] = np.array([r.objective for r in results])
+            evaluations[i] = dict(counts)
+    print(
+        f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M %Z')}; "
+        f"set ({args.set}), {len(cases)} cases, {args.repeat} timed rounds\n"
+    )
+    print(
+        "| configuration | wall s min / median | CPU s min / median | refine calls / lanes "
+        "| polish calls / lanes | objectives vs the first: higher (>1e-6), worst; lower, best "
+        "| sum |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for i, config in enumerate(configs):
+        rel = objectives[i] / objectives[0] - 1.0
+        refine = evaluations[i].get("refine", (0, 0))
+        polish = evaluations[i].get("polish", (0, 0))
+        print(
+            f"| `{json.dumps(config)}` | {min(wall[i]):.2f} / {np.median(wall[i]):.2f} | "
+            f"{min(cpu[i]):.2f} / {np.median(cpu[i]):.2f} | {refine[0]} / {refine[1]} | "
+            f"{polish[0]} / {polish[1]} | {(rel > 1e-6).sum()}, {rel.max():+.1e}; "
+            f"{(rel < -1e-6).sum()}, {rel.min():+.1e} | {objectives[i].sum():.6f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
