@@ -38,7 +38,12 @@ def _apply(config: dict) -> dict:
         module_name, _, attribute = name.rpartition(".")
         if not module_name or not attribute:
             raise SystemExit(f"configuration key {name!r}: use module.NAME, e.g. search.COMPACTION")
-        module = importlib.import_module(f"sostiae_jax.{module_name}")
+        try:
+            module = importlib.import_module(f"sostiae_jax.{module_name}")
+        except ModuleNotFoundError:
+            raise SystemExit(
+                f"configuration key {name!r}: no module sostiae_jax.{module_name}"
+            ) from None
         if not hasattr(module, attribute):
             raise SystemExit(
                 f"configuration key {name!r}: sostiae_jax.{module_name} has no {attribute}"
@@ -75,7 +80,17 @@ def main() -> None:
     parser.add_argument("--set", default="a", choices=["a", "b"])
     parser.add_argument("--repeat", type=int, default=3, help="timed rounds (default 3)")
     args = parser.parse_args()
-    configs = [json.loads(text) for text in args.configs]
+    configs = []
+    for text in args.configs:
+        try:
+            config = json.loads(text)
+        except json.JSONDecodeError:
+            config = None
+        if not isinstance(config, dict):
+            parser.error(f"configuration {text!r}: pass a JSON object such as '{{}}'")
+        configs.append(config)
+    for config in configs:  # every key checked before the first run
+        _apply(_apply(config))
     import throughput
 
     import sostiae_jax as sj
