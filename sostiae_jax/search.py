@@ -48,12 +48,11 @@ __all__ = [
 ]
 
 #: Relative gain below which a polish iteration counts as no progress, and how many such
-#: tries in a row freeze a problem. The polish's Newton steps land within 1e-8 of the final
-#: objective in 3 iterations (median; 9 at the 90th percentile, the 264-case grid), so two
-#: tries settle it: with four, the tail was two more evaluations per problem (polish
-#: lane-evaluations 2644 against 2027) and the grid's second call 2.89 s against 2.55 s
-#: (medians of 5, ``benchmarks/search_knobs.py``, 2026-12-15); 3 of the 264 objectives higher
-#: by 2.6e-6 at most, none lower.
+#: tries in a row freeze a problem. The polish's Newton steps settle in a few iterations, so
+#: two tries settle it: with four, the 264-case grid's polish spent 2644 lane-evaluations
+#: against 2027 and its second call took 2.89 s against 2.55 s (medians of 5,
+#: ``benchmarks/search_knobs.py``, 2026-12-15); 3 of the 264 objectives higher by 2.6e-6 at
+#: most, none lower.
 POLISH_TOLERANCE = 1e-9
 POLISH_PATIENCE = 2
 #: Basin hopping scatters points around the best by factors in [1/HOP_SPREAD, HOP_SPREAD].
