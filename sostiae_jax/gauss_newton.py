@@ -329,7 +329,7 @@ def _device_step(
         alphas = jnp.asarray(MODEL_ALPHAS, e.dtype)
 
     if chain is None:  # IRLS, tile by tile (see IRLS_TILE)
-        parts = (e, jnp.swapaxes(jac, 0, 1), weights, quadratic, free)
+        parts = (e, jac[0], jac[1], jac[2], weights, quadratic, free)
         tiled = _lane_tiles(parts, IRLS_TILE)
         d = jax.lax.map(lambda tile: _irls_lanes(tile, inner), tiled)
         d = d.reshape(-1, 3)[:count]
@@ -403,10 +403,10 @@ def _lane_tiles(parts, tile: int):
 
 
 def _irls_lanes(tile, inner: int):
-    """``inner`` IRLS solves for the lanes of ``tile = (e (K, n), jac (K, 3, n), weights (K,
-    n), quadratic (K, n) or None, free (K, 3))``: the step ``(K, 3)`` from 0."""
-    e, jac, weights, quadratic, free = tile
-    jac = jnp.swapaxes(jac, 0, 1)
+    """``inner`` IRLS solves for the lanes of ``tile = (e, jac_0, jac_1, jac_2, weights,
+    quadratic or None, free)``, each ``(K, n)`` but ``free (K, 3)``: the step ``(K, 3)`` from
+    0."""
+    e, *jac, weights, quadratic, free = tile
     floor = jnp.asarray(IRLS_FLOOR, e.dtype)
 
     def body(_, d):
