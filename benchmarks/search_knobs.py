@@ -1,7 +1,7 @@
 """Search settings side by side in one process, alternating (issue 15).
 
     python benchmarks/search_knobs.py \\
-        '{"search.COMPACTION": [4, 16, 64], "search.POLISH_PATIENCE": 4}' '{}' --repeat 5
+        '{"search.POLISH_TILE": 64, "search.POLISH_PATIENCE": 4}' '{}' --repeat 5
     python benchmarks/search_knobs.py '{}' '{"gauss_newton.IRLS_TILE": 8}' --set b
 
 Each argument is one configuration: a JSON object mapping ``module.NAME`` (a module of the
@@ -37,7 +37,9 @@ def _apply(config: dict) -> dict:
     for name, value in config.items():
         module_name, _, attribute = name.rpartition(".")
         if not module_name or not attribute:
-            raise SystemExit(f"configuration key {name!r}: use module.NAME, e.g. search.COMPACTION")
+            raise SystemExit(
+                f"configuration key {name!r}: use module.NAME, e.g. search.POLISH_TILE"
+            )
         try:
             module = importlib.import_module(f"sostiae_jax.{module_name}")
         except ModuleNotFoundError:
@@ -59,7 +61,7 @@ def _count_evaluations(counts: dict) -> None:
 
     original = search.projected_gauss_newton
 
-    def counted(evaluate, theta, lower, upper, iterations, patience=4, tolerance=1e-10):
+    def counted(evaluate, theta, lower, upper, iterations, tolerance=1e-10, **kwargs):
         role = "polish" if tolerance == search.POLISH_TOLERANCE else "refine"
 
         def wrapped(flat, active):
@@ -67,9 +69,7 @@ def _count_evaluations(counts: dict) -> None:
             counts[role] = (calls + 1, lanes + int(np.sum(active)))
             return evaluate(flat, active)
 
-        return original(
-            wrapped, theta, lower, upper, iterations, patience=patience, tolerance=tolerance
-        )
+        return original(wrapped, theta, lower, upper, iterations, tolerance=tolerance, **kwargs)
 
     search.projected_gauss_newton = counted
 

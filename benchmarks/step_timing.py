@@ -7,8 +7,13 @@ A first ``tune_cases`` call on set (a) of ``throughput.py`` records the argument
 ``gauss_newton.linearise_step`` call (the objective, its forward-difference linearisation and
 the step, one jitted program per shape); the script then times one call of each distinct shape
 (``--calls`` times, after a warm-up) and reports the minimum and the median: the refinement's
-evaluation (search grid, IRLS) and the polish's (reporting grid, Newton) at each compaction
-level. Run it for two checkouts one after the other, twice, to compare them side by side.
+evaluation (search grid, IRLS) and the polish's (reporting grid, Newton), each in its tiles
+(``search.REFINE_TILE``). Run it for two checkouts one after the other, twice, to compare them
+side by side.
+
+``--lanes 48 96 288`` records the chunk's evaluations whole (no tiles, see
+``search.REFINE_TILE``) and times each on its first N lanes per point instead, with the time per
+lane: what sets the tile sizes.
 """
 
 from __future__ import annotations
@@ -28,6 +33,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--calls", type=int, default=15, help="timed calls per shape")
     parser.add_argument("--set", default="a", choices=["a", "b"])
+    parser.add_argument(
+        "--lanes", type=int, nargs="*", default=[], help="time on the first N lanes per point"
+    )
     args = parser.parse_args()
     import jax
     import throughput
@@ -46,6 +54,8 @@ def main() -> None:
         return original(*call_args, **kwargs)
 
     search.linearise_step = recording
+    if args.lanes:  # the whole chunk's evaluations, to slice
+        search.REFINE_TILE = search.POLISH_TILE = 10**9
     sj.tune_cases(throughput._cases(throughput.SETS[args.set][1]()))
     search.linearise_step = original
     print(
@@ -53,20 +63,46 @@ def main() -> None:
         f"package at {os.path.dirname(sj.__file__)}\n"
     )
     print(
-        "| kernel | grid steps | points x lanes | step | ms min / median |\n|---|---|---|---|---|"
+        "| kernel | grid steps | points x lanes | step | ms min / median | us per lane |\n"
+        "|---|---|---|---|---|---|"
     )
     for (kind, steps, shape, newton), (call_args, kwargs) in sorted(recorded.items()):
-        jax.block_until_ready(original(*call_args, **kwargs))
-        times = []
-        for _ in range(args.calls):
-            start = time.perf_counter()
-            jax.block_until_ready(original(*call_args, **kwargs))
-            times.append(time.perf_counter() - start)
-        step = "Newton (polish)" if newton else "IRLS (refine)"
-        print(
-            f"| {kind} | {steps} | {shape[0]} x {shape[1]} | {step} | "
-            f"{1e3 * min(times):.1f} / {1e3 * np.median(times):.1f} |"
-        )
+        for lanes in args.lanes or [shape[1]]:
+            if lanes > shape[1]:
+                continue
+            sliced = _first_lanes(call_args, lanes)
+            jax.block_until_ready(original(*sliced, **kwargs))
+            times = []
+            for _ in range(args.calls):
+                start = time.perf_counter()
+                jax.block_until_ready(original(*sliced, **kwargs))
+                times.append(time.perf_counter() - start)
+            step = "Newton (polish)" if newton else "IRLS (refine)"
+            print(
+                f"| {kind} | {steps} | {shape[0]} x {lanes} | {step} | "
+                f"{1e3 * min(times):.1f} / {1e3 * np.median(times):.1f} | "
+                f"{1e6 * min(times) / (shape[0] * lanes):.1f} |"
+            )
+
+
+def _first_lanes(call_args: tuple, lanes: int) -> tuple:
+    """``linearise_step``'s arguments for the first ``lanes`` lanes of each point."""
+    import jax
+
+    arrays, theta, spec, weights, quadratic, lower, upper = call_args
+    points, total = theta.shape[:2]
+    if lanes == total:
+        return call_args
+    index = np.concatenate([np.arange(lanes) + point * total for point in range(points)])
+    return (
+        jax.tree_util.tree_map(lambda leaf: leaf[:lanes], arrays),
+        theta[:, :lanes],
+        spec,
+        weights[:, index],
+        None if quadratic is None else quadratic[:, index],
+        lower[index],
+        upper[index],
+    )
 
 
 if __name__ == "__main__":

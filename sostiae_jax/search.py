@@ -43,6 +43,7 @@ __all__ = [
     "start_points",
     "objective_values",
     "refine",
+    "pack_tiles",
     "stable_candidates",
     "search_chunk",
 ]
@@ -101,40 +102,35 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
 
 
-#: Converged lanes are left out of the evaluations once the active ones fit in half of those
-#: evaluated, then in a quarter, 1/16 and 1/64 (the divisors; a ladder of batch sizes, at least
-#: :data:`MIN_COMPACT`, each at most half the one before: :func:`compaction_ladder`), so that a
-#: few slow lanes do not cost the whole batch (the polish's tail: 10 of 256 lanes still active
-#: after 55 iterations, measured on the paper's plants, benchmarks/README.md). Each size is one
-#: more compiled program (1-3 s in a fresh process, loaded from the program store in about
-#: 0.1 s after that), so batches of 64 lanes or fewer are never compacted (the 264-case grid
-#: ran as fast with a floor of 64 as with 8: 5.5 s vs 5.75 s warm). The half step pays for its
-#: program: the 264-case grid's polish (288 lanes, still 129-213 active for three iterations)
-#: went 288 -> 72 lanes without it, and its second call took 2.89 s (median of 5) without
-#: against 2.69 s with it, objectives identical (``benchmarks/search_knobs.py``, 2026-12-15).
-COMPACTION = (2, 4, 16, 64)
-MIN_COMPACT = 64
+#: A chunk of single-lane problems with more lanes than this (points x problems) is evaluated
+#: in tiles of that many lanes: the refinement on the search grid (REFINE_TILE) and the polish
+#: on the reporting grid (POLISH_TILE). Every tile is one call of the same compiled program,
+#: whatever the chunk's size, and converged lanes are left out by packing the active ones into
+#: fewer tiles once they fit (:func:`pack_tiles`), so a few slow lanes do not cost the whole
+#: batch (the polish's tail: 1-22 of 288 lanes still active for its last 8 iterations on the
+#: 264-case grid). Small tiles are also faster per lane: a polish evaluation (objective,
+#: linearisation and Newton step on 5121 + 2001 samples) takes 177-190 us per lane at 48-96
+#: lanes and 272 us at 288, a refinement evaluation 25-28 us per lane at 192-864 lanes
+#: (``benchmarks/step_timing.py --lanes``, 2026-12-15). Chunks at most one tile long run whole,
+#: as one program of their own size.
+REFINE_TILE = 288
+POLISH_TILE = 48
 
 
-def compaction_ladder(total: int) -> list[int]:
-    """The batch sizes below ``total`` lanes that refine compacts to: ``total / k`` for the
-    divisors ``k`` of :data:`COMPACTION`, at least :data:`MIN_COMPACT`, each at most half the
-    size before it (a level that saves less costs a compiled program for little: 320 lanes go
-    to 160 and 80, not on to 64)."""
-    ladder: list[int] = []
-    for divisor in COMPACTION:
-        size = max(MIN_COMPACT, -(-total // divisor))
-        if size <= (ladder[-1] if ladder else total) // 2:
-            ladder.append(size)
-    return ladder
+def pack_tiles(live: np.ndarray, size: int) -> np.ndarray:
+    """The lanes ``live`` cut into ``(tiles, size)``, the last tile padded with copies of the
+    first lane (its results are that lane's)."""
+    count = -(-live.size // size)
+    return np.concatenate([live, np.full(count * size - live.size, live[0])]).reshape(count, size)
 
 
-class _Compacted:
-    """The lanes of a single-group chunk evaluated at one level of the compaction ladder."""
+class _Tile:
+    """Some lanes (flattened ``(point, problem)`` indices) of a single-group chunk, with their
+    arrays gathered (on the host: an eager gather would compile per leaf) and placed."""
 
     def __init__(self, batch, lanes: np.ndarray, size: int):
-        self.lanes = lanes  # flattened (point, problem) lanes, padded by repeating the first
-        problems = lanes % size  # gathered on the host: an eager gather compiles per leaf
+        self.lanes = lanes
+        problems = lanes % size
         self.arrays = jax.tree_util.tree_map(
             lambda leaf: jax.device_put(np.asarray(leaf)[problems]), batch.arrays
         )
@@ -153,7 +149,8 @@ def refine(
     patience: int = 4,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Projected Gauss-Newton from theta ``(G, P, 3)`` on the ``role`` grid (``tolerance``,
-    ``patience``: see :func:`~sostiae_jax.gauss_newton.projected_gauss_newton`).
+    ``patience``: see :func:`~sostiae_jax.gauss_newton.projected_gauss_newton`); chunks of
+    single-lane problems longer than a tile run in tiles (:data:`REFINE_TILE`).
 
     Returns ``(theta (G, P, 3), f (G, P), evaluations)``.
     """
@@ -172,14 +169,15 @@ def refine(
         )
     total = points * chunk.size
     newton = role == "report"  # the polish: Newton on the interpolated model (gauss_newton)
-    ladder = compaction_ladder(total)
-    compacted: list[_Compacted] = []
-
-    if members is None:  # single-lane problems of one group: the step is computed on device
+    size = POLISH_TILE if newton else REFINE_TILE
+    tiles: list[_Tile] = []
+    in_tiles = members is None and total > size
+    if members is None and not in_tiles:  # one group of single-lane problems: step on device
         device_weights = _put(tiled[0][0])
         device_quadratic = None if tiled[0][1] is None else _put(tiled[0][1])
 
-    def evaluate_all(flat: np.ndarray):
+    def evaluate_all(flat: np.ndarray, active: np.ndarray):
+        check()
         current = flat.reshape(points, chunk.size, 3)
         if members is None:
             batch = chunk.groups[0].batch(role)
@@ -204,37 +202,37 @@ def refine(
         step = gauss_newton_step(models, flat, lower, upper, members)
         return aggregate(f_lanes, members), step
 
-    def evaluate(flat: np.ndarray, active: np.ndarray):
+    def evaluate_tiles(flat: np.ndarray, active: np.ndarray):
         check()
         live = np.nonzero(active)[0]
-        if members is not None or not ladder or live.size > ladder[0]:
-            if not compacted:
-                return evaluate_all(flat)
-        fits = [size for size in ladder if size >= live.size]
-        if fits and (not compacted or fits[-1] < compacted[-1].lanes.size):
-            size = fits[-1]
-            lanes = np.concatenate([live, np.full(size - live.size, live[0])])
-            compacted.append(_Compacted(chunk.groups[0].batch(role), lanes, chunk.size))
-        part = compacted[-1]
-        batch = chunk.groups[0].batch(role)
-        f_part, step_part = linearise_step(
-            part.arrays,
-            _put(flat[part.lanes][None]),
-            batch.spec,
-            part.weights,
-            part.quadratic,
-            lower[part.lanes],
-            upper[part.lanes],
-            newton=newton,
-        )
-        f = np.full(total, np.inf)
+        touched = [tile for tile in tiles if active[tile.lanes].any()]
+        if not tiles or len(touched) > -(-live.size // size):  # (re)pack the active lanes
+            batch = chunk.groups[0].batch(role)
+            tiles[:] = [_Tile(batch, lanes, chunk.size) for lanes in pack_tiles(live, size)]
+            touched = list(tiles)
+        spec = chunk.groups[0].batch(role).spec
+        outputs = [  # dispatched together: the device runs one while Python sends the next
+            linearise_step(
+                tile.arrays,
+                _put(flat[tile.lanes][None]),
+                spec,
+                tile.weights,
+                tile.quadratic,
+                lower[tile.lanes],
+                upper[tile.lanes],
+                newton=newton,
+            )
+            for tile in touched
+        ]
+        f = np.full(total, np.inf)  # lanes left out are frozen: their values are not used
         step = np.zeros_like(flat)
-        f[part.lanes] = np.asarray(f_part)
-        step[part.lanes] = np.asarray(step_part)
+        for tile, (f_tile, step_tile) in zip(touched, outputs, strict=True):
+            f[tile.lanes] = np.asarray(f_tile)
+            step[tile.lanes] = np.asarray(step_tile)
         return f, step
 
     flat, f, evaluations = projected_gauss_newton(
-        evaluate,
+        evaluate_tiles if in_tiles else evaluate_all,
         theta.reshape(-1, 3),
         lower,
         upper,

@@ -80,32 +80,54 @@ def test_ms_limit_is_enforced_on_astroms_benchmark(paper_numbers):
     assert np.max(np.abs(1 / (1 + loop))) <= 1.6 * 1.01
 
 
-def test_the_compaction_ladder_halves_at_least_at_each_level():
-    from sostiae_jax.search import compaction_ladder
+def test_pack_tiles_cuts_the_lanes_and_pads_the_last_tile_with_the_first_lane():
+    from sostiae_jax.search import pack_tiles
 
-    assert compaction_ladder(320) == [160, 80]  # not on to 64 (a compile for a fifth)
-    assert compaction_ladder(288) == [144, 72]  # the 264-case grid's polish
-    assert compaction_ladder(960) == [480, 240, 64]
-    assert compaction_ladder(4096) == [2048, 1024, 256, 64]
-    assert compaction_ladder(128) == [64] and compaction_ladder(100) == []
-    for total in range(1, 5000, 7):
-        ladder = compaction_ladder(total)
-        assert all(size >= 64 for size in ladder)
-        assert all(2 * b <= a for a, b in zip([total, *ladder][:-1], ladder, strict=True))
+    np.testing.assert_array_equal(
+        pack_tiles(np.array([3, 5, 8, 9, 12]), 2), [[3, 5], [8, 9], [12, 3]]
+    )
+    np.testing.assert_array_equal(pack_tiles(np.arange(4), 4), [[0, 1, 2, 3]])
+    np.testing.assert_array_equal(pack_tiles(np.array([7]), 3), [[7, 7, 7]])
 
 
-def test_compacting_converged_lanes_changes_no_result(monkeypatch):
-    # the refine/polish loop evaluates only active lanes once they fit half of the batch;
-    # lanes are independent, so the gains must be those of evaluating every lane every time
+def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
+    # a chunk longer than a tile runs in tiles of one shape, packed anew as lanes converge;
+    # lanes are independent, so the results are those of evaluating the chunk whole, up to the
+    # rounding of the polish's float32 model (its sums over rows are vectorised by the batch's
+    # shape): measured 0 for the refinement's tiles, 2.7e-8 relative in the objective and
+    # 1.4e-6 in the gains for the polish's, within its convergence tolerance
     import sostiae_jax.search as search
 
     plants = [([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])]
-    monkeypatch.setattr(search, "COMPACTION", ())  # never compact
-    full = sj.tune_batch(plants, ts=2.5, po=1.0)
-    monkeypatch.setattr(search, "MIN_COMPACT", 8)  # down to 8 of 256 refine lanes
-    compacted = sj.tune_batch(plants, ts=2.5, po=1.0)
+    monkeypatch.setattr(search, "REFINE_TILE", 10**6)  # whole chunks
+    monkeypatch.setattr(search, "POLISH_TILE", 10**6)
+    whole = sj.tune_batch(plants, ts=2.5, po=1.0)
+    shapes = []
+    original = search.linearise_step
+
+    def recording(arrays, theta, spec, *args, newton=False, **kwargs):
+        shapes.append((newton, theta.shape))
+        return original(arrays, theta, spec, *args, newton=newton, **kwargs)
+
+    evaluations = []
+    solver = search.projected_gauss_newton
+
+    def counting(evaluate, *args, **kwargs):
+        def counted(flat, active):
+            evaluations.append(len(shapes))
+            return evaluate(flat, active)
+
+        return solver(counted, *args, **kwargs)
+
+    monkeypatch.setattr(search, "linearise_step", recording)
+    monkeypatch.setattr(search, "projected_gauss_newton", counting)
+    monkeypatch.setattr(search, "REFINE_TILE", 5)  # 3 points x 4 lanes: 3 tiles, then fewer
+    monkeypatch.setattr(search, "POLISH_TILE", 3)  # 4 lanes: 2 tiles, then 1
+    tiled = sj.tune_batch(plants, ts=2.5, po=1.0)
+    assert set(shapes) == {(False, (1, 5, 3)), (True, (1, 3, 3))}
+    calls = np.diff(evaluations + [len(shapes)])  # tiles evaluated per evaluation
+    polish = [count for count, start in zip(calls, evaluations, strict=True) if shapes[start][0]]
+    assert set(calls) <= {1, 2, 3} and polish[0] == 2 and polish[-1] == 1  # packed anew
     for key in ("kp", "ki", "kd"):
-        np.testing.assert_allclose(
-            getattr(compacted, key), getattr(full, key), rtol=1e-9, atol=1e-12
-        )
-    np.testing.assert_allclose(compacted.objective, full.objective, rtol=1e-12)
+        np.testing.assert_allclose(getattr(tiled, key), getattr(whole, key), rtol=2e-5, atol=1e-9)
+    np.testing.assert_allclose(tiled.objective, whole.objective, rtol=2e-7)
