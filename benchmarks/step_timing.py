@@ -13,7 +13,9 @@ side by side.
 
 ``--lanes 48 96 288`` records the chunk's evaluations whole (no tiles, see
 ``search.REFINE_TILE``) and times each on its first N lanes per point instead, with the time per
-lane: what sets the tile sizes.
+lane: what sets the tile sizes. ``--screen 4 8 64`` times instead the objective of the screened
+points of each chunk (``search.objective_values``, recorded in one call) on blocks of the first N
+points, with the time for all of them in such blocks: what sets ``search.OBJECTIVE_LANES``.
 """
 
 from __future__ import annotations
@@ -36,7 +38,13 @@ def main() -> None:
     parser.add_argument(
         "--lanes", type=int, nargs="*", default=[], help="time on the first N lanes per point"
     )
+    parser.add_argument(
+        "--screen", type=int, nargs="*", default=[], help="time the screen in blocks of N points"
+    )
     args = parser.parse_args()
+    if args.screen:
+        screen(args)
+        return
     import jax
     import throughput
 
@@ -82,6 +90,47 @@ def main() -> None:
                 f"| {kind} | {steps} | {shape[0]} x {lanes} | {step} | "
                 f"{1e3 * min(times):.1f} / {1e3 * np.median(times):.1f} | "
                 f"{1e6 * min(times) / (shape[0] * lanes):.1f} |"
+            )
+
+
+def screen(args) -> None:
+    """The objective of each chunk's screened points in blocks of ``args.screen`` points."""
+    import jax
+    import throughput
+
+    import sostiae_jax as sj
+    import sostiae_jax.search as search
+
+    recorded: dict = {}
+    original = search.objective
+
+    def recording(arrays, theta, spec):
+        recorded.setdefault((spec.kind, spec.n_steps, tuple(theta.shape)), (arrays, theta, spec))
+        return original(arrays, theta, spec)
+
+    search.objective = recording
+    search.OBJECTIVE_LANES = 10**9  # every chunk's points in one call, to cut
+    sj.tune_cases(throughput._cases(throughput.SETS[args.set][1]()))
+    search.objective = original
+    print(f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M %Z')}\n")
+    print("| kernel | grid steps | points x lanes | block | ms min / median | all points |")
+    print("|---|---|---|---|---|---|")
+    for (kind, steps, shape), (arrays, theta, spec) in sorted(recorded.items()):
+        points = shape[0]
+        if points < max(args.screen):
+            continue  # not a screen
+        for block in args.screen:
+            part = theta[:block]
+            jax.block_until_ready(original(arrays, part, spec))
+            times = []
+            for _ in range(args.calls):
+                start = time.perf_counter()
+                jax.block_until_ready(original(arrays, part, spec))
+                times.append(time.perf_counter() - start)
+            print(
+                f"| {kind} | {steps} | {points} x {shape[1]} | {block} | "
+                f"{1e3 * min(times):.2f} / {1e3 * np.median(times):.2f} | "
+                f"{1e3 * min(times) * -(-points // block):.0f} ms |"
             )
 
 

@@ -42,6 +42,7 @@ __all__ = [
     "SearchOutcome",
     "start_points",
     "objective_values",
+    "point_blocks",
     "refine",
     "pack_tiles",
     "stable_candidates",
@@ -90,6 +91,21 @@ def _lane_problems(group: Group) -> np.ndarray:
     return np.array([problem for problem, _ in group.slots])
 
 
+#: :func:`objective_values` evaluates at most about this many lanes (points x lanes) per call,
+#: in blocks of points of one shape (the last padded by repeating its last point): the 64
+#: screened points of the 264-case grid (288 lanes, 18432 in all) took 180 ms in one call and
+#: 82-90 ms in calls of 1152-2304 lanes (4-8 points), whose responses stay in cache
+#: (``benchmarks/step_timing.py --screen``, 2026-12-15).
+OBJECTIVE_LANES = 2048
+
+
+def point_blocks(points: int, lanes: int) -> tuple[int, int]:
+    """``(calls, points per call)`` for :func:`objective_values`: at most about
+    :data:`OBJECTIVE_LANES` lanes per call (at least one point), the points spread evenly."""
+    calls = -(-points // max(1, OBJECTIVE_LANES // max(lanes, 1)))
+    return calls, -(-points // calls)
+
+
 def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     """The (aggregate) objective of every problem at theta ``(G, P, 3)`` -> ``(G, P)``."""
     points = theta.shape[0]
@@ -97,8 +113,17 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     check()
     for group in chunk.groups:
         batch = group.batch(role)
-        lane_theta = _put(theta[:, _lane_problems(group)])
-        values.append(np.asarray(objective(batch.arrays, lane_theta, batch.spec)).reshape(-1))
+        lane_theta = theta[:, _lane_problems(group)]
+        calls, per_call = point_blocks(points, lane_theta.shape[1])
+        padded = np.concatenate(
+            [lane_theta, np.repeat(lane_theta[-1:], calls * per_call - points, axis=0)]
+        )
+        outputs = [  # dispatched together, then read
+            objective(batch.arrays, _put(padded[k * per_call : (k + 1) * per_call]), batch.spec)
+            for k in range(calls)
+        ]
+        value = np.concatenate([np.asarray(output) for output in outputs])[:points]
+        values.append(value.reshape(-1))
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
 
 

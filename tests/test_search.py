@@ -90,6 +90,30 @@ def test_pack_tiles_cuts_the_lanes_and_pads_the_last_tile_with_the_first_lane():
     np.testing.assert_array_equal(pack_tiles(np.array([7]), 3), [[7, 7, 7]])
 
 
+def test_point_blocks_bound_the_lanes_per_call_and_spread_the_points():
+    from sostiae_jax.search import OBJECTIVE_LANES, point_blocks
+
+    assert point_blocks(64, 288) == (10, 7)  # 7 x 288 = 2016 lanes per call, 70 points
+    assert point_blocks(3, 288) == (1, 3) and point_blocks(64, 16) == (1, 64)
+    assert point_blocks(64, 10 * OBJECTIVE_LANES) == (64, 1)  # at least one point per call
+    for points in (1, 3, 17, 64):
+        for lanes in (1, 8, 288, 4096):
+            calls, per_call = point_blocks(points, lanes)
+            assert calls * per_call >= points > (calls - 1) * per_call
+            assert per_call * lanes <= OBJECTIVE_LANES or per_call == 1
+
+
+def test_objective_values_in_blocks_of_points_change_no_result(monkeypatch):
+    import sostiae_jax.search as search
+
+    plants = [([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])]
+    whole = sj.tune_batch(plants, ts=2.5, po=1.0)  # 64 screened points x 4 lanes: one call
+    monkeypatch.setattr(search, "OBJECTIVE_LANES", 12)  # 3 points per call, the last padded
+    blocks = sj.tune_batch(plants, ts=2.5, po=1.0)
+    for key in ("kp", "ki", "kd", "objective"):
+        np.testing.assert_array_equal(getattr(blocks, key), getattr(whole, key))
+
+
 def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
     # a chunk longer than a tile runs in tiles of one shape, packed anew as lanes converge;
     # lanes are independent, so the results are those of evaluating the chunk whole, up to the
