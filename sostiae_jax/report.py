@@ -23,7 +23,7 @@ from .interrupt import check
 from .objective import simulate_runs
 from .result import BatchResult, RobustResult, Status, TuneResult
 from .search import SearchOutcome
-from .stability import loop_batch, loop_poles, stability_margin
+from .stability import lanes_poles, loop_batch, stability_margin
 
 __all__ = ["report_chunk", "criterion_value", "LIMIT_TOLERANCE"]
 
@@ -244,10 +244,10 @@ def report_chunk(
         stable = stability_margin(group.loops, gains[:, None, :])[:, 0] < 0.0
         pd_gains = np.where(_is_pi(group)[:, None] * np.array([False, False, True]), 0.0, gains)
         figures = _Figures(group.members, pd_gains, stable, runs)
+        poles = lanes_poles(group.loops, gains)
         for lane, (problem, member) in enumerate(group.slots):
             if problem >= len(chunk.items) or (problem, member) in member_results:
                 continue
-            poles = loop_poles(group.loops, gains[lane], lane)
             result = _member_result(
                 group.members[lane],
                 gains[lane],
@@ -257,7 +257,7 @@ def report_chunk(
                 (runs[0][:, lane], runs[1][:, lane], runs[2][:, lane]),
                 figures,
                 lane,
-                poles,
+                poles[lane],
                 starts,
                 outcome.evaluations,
             )

@@ -22,7 +22,7 @@ import numpy as np
 from .controller import continuous_law, sampled_law, structure_flags
 from .loop import PlantArrays, continuous_loop, sampled_loop
 
-__all__ = ["LoopBatch", "loop_batch", "stability_margin", "loop_poles"]
+__all__ = ["LoopBatch", "loop_batch", "stability_margin", "loop_poles", "lanes_poles"]
 
 
 @dataclass
@@ -138,11 +138,14 @@ def stability_margin(batch: LoopBatch, gains: np.ndarray) -> np.ndarray:
 def loop_poles(batch: LoopBatch, gains: np.ndarray, lane: int) -> np.ndarray:
     """The closed-loop poles of one lane (``z``-plane for a sampled loop) without the padding
     and the controller's unused modes."""
-    matrix = _matrices(_slice(batch, lane), gains[None, None])[0, 0]
+    return lanes_poles(_slice(batch, lane), np.asarray(gains)[None])[0]
+
+
+def _kept_modes(batch: LoopBatch, gains: np.ndarray, lane: int) -> tuple[int, ...]:
+    """The states of lane ``lane``'s loop matrix that are its own modes at ``gains (3,)``."""
     n_pad = batch.plant.a.shape[-1]
-    order = int(batch.orders[lane])
-    kp, ki, kd = gains
-    keep = list(range(order))
+    _, ki, kd = gains
+    keep = list(range(int(batch.orders[lane])))
     if ki != 0.0:
         keep.append(n_pad)
     if batch.sampled:
@@ -153,8 +156,22 @@ def loop_poles(batch: LoopBatch, gains: np.ndarray, lane: int) -> np.ndarray:
         keep += list(range(n_pad + 2, n_pad + 2 + periods))
     elif kd != 0.0 and batch.filtered[lane] > 0:
         keep.append(n_pad + 1)
-    del kp
-    return np.linalg.eigvals(matrix[np.ix_(keep, keep)])
+    return tuple(keep)
+
+
+def lanes_poles(batch: LoopBatch, gains: np.ndarray) -> list[np.ndarray]:
+    """:func:`loop_poles` of every lane at its gains ``(L, 3)``: the loop matrices built at
+    once, the eigenvalues taken for lanes with the same modes together."""
+    matrices = _matrices(batch, gains[:, None])[:, 0]
+    keeps = [_kept_modes(batch, gains[lane], lane) for lane in range(gains.shape[0])]
+    poles: list[np.ndarray] = [np.empty(0, complex)] * len(keeps)
+    for keep in set(keeps):
+        lanes = [lane for lane, k in enumerate(keeps) if k == keep]
+        index = np.array(keep)
+        values = np.linalg.eigvals(matrices[np.ix_(lanes, index, index)])
+        for lane, value in zip(lanes, values, strict=True):
+            poles[lane] = value
+    return poles
 
 
 def _slice(batch: LoopBatch, lane: int) -> LoopBatch:

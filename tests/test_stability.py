@@ -14,7 +14,7 @@ from reference import controller, sampled_controller
 
 import sostiae_jax as sj
 from sostiae_jax import batching
-from sostiae_jax.stability import loop_batch, loop_poles, stability_margin
+from sostiae_jax.stability import lanes_poles, loop_batch, loop_poles, stability_margin
 
 PAPER3 = ([1], [1, 3, 3, 1])
 NMP = ([-0.5, 1], [1, 3, 3, 1])
@@ -183,6 +183,31 @@ def test_sampled_loop_poles_are_the_discrete_closed_loops(sampled_batch):
         for g in columns:
             got = loop_poles(sampled_batch, np.array(g, dtype=float), lane)
             assert_same_poles(got, sampled_poles(plant, structure, g, tf, periods), rtol=1e-6)
+
+
+@pytest.mark.parametrize("which", ["continuous", "sampled"])
+def test_lanes_poles_are_each_lanes_python_control_poles(which, continuous_batch, sampled_batch):
+    # every lane at once, lanes with different kept modes (Ki = 0, Kd = 0) in one call
+    table, batch = (
+        (CONTINUOUS, continuous_batch)
+        if which == "continuous"
+        else (
+            SAMPLED,
+            sampled_batch,
+        )
+    )
+    for column in range(max(len(row[-1]) for row in table)):
+        gains = np.array([row[-1][min(column, len(row[-1]) - 1)] for row in table], dtype=float)
+        got = lanes_poles(batch, gains)
+        assert len(got) == len(table)
+        for lane, row in enumerate(table):
+            if which == "continuous":
+                plant, structure, tf = row[:3]
+                expected = continuous_poles(plant, structure, gains[lane], tf)
+            else:
+                plant, structure, tf, periods = row[:4]
+                expected = sampled_poles(plant, structure, gains[lane], tf, periods)
+            assert_same_poles(got[lane], expected, rtol=1e-6)
 
 
 DELAYED = [
