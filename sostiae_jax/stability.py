@@ -166,7 +166,7 @@ def lanes_poles(batch: LoopBatch, gains: np.ndarray) -> list[np.ndarray]:
     keeps = [_kept_modes(batch, gains[lane], lane) for lane in range(gains.shape[0])]
     poles: list[np.ndarray] = [np.empty(0, complex)] * len(keeps)
     for keep in set(keeps):
-        lanes = [lane for lane, k in enumerate(keeps) if k == keep]
+        lanes = np.array([lane for lane, k in enumerate(keeps) if k == keep])
         index = np.array(keep)
         values = np.linalg.eigvals(matrices[np.ix_(lanes, index, index)])
         for lane, value in zip(lanes, values, strict=True):
