@@ -6,8 +6,10 @@
 
 Each argument is one configuration: a JSON object mapping ``module.NAME`` (a module of the
 package) to the value the constant takes for that configuration's runs (lists become tuples);
-``{}`` is the code as it stands. The configurations run one after another, ``--repeat`` rounds
-after a first (compiling) one, all in this process, so the VM's drift hits them alike; the
+``{}`` is the code as it stands; a key ``options.NAME`` sets a :class:`sostiae_jax.TuneOptions`
+field instead (``{"options.iterations": 20}``). The configurations run one after another,
+``--repeat`` rounds after a first (compiling) one, all in this process, so the VM's drift hits
+them alike; the
 script reports per configuration the minimum and median wall time and process CPU time of the
 second and later calls of ``tune_cases`` on set (a) or (b) of ``throughput.py``, the refinement's
 and the polish's evaluations (calls and lane-evaluations), and how its objectives compare with
@@ -35,6 +37,8 @@ def _apply(config: dict) -> dict:
     """Set the constants of ``config``; returns the previous values."""
     previous = {}
     for name, value in config.items():
+        if name.startswith("options."):
+            continue  # a tuning option: see _options
         module_name, _, attribute = name.rpartition(".")
         if not module_name or not attribute:
             raise SystemExit(
@@ -53,6 +57,17 @@ def _apply(config: dict) -> dict:
         previous[name] = getattr(module, attribute)
         setattr(module, attribute, tuple(value) if isinstance(value, list) else value)
     return previous
+
+
+def _options(config: dict):
+    """The :class:`sostiae_jax.TuneOptions` of ``config``'s ``options.NAME`` keys."""
+    import sostiae_jax as sj
+
+    fields = {k.removeprefix("options."): v for k, v in config.items() if k.startswith("options.")}
+    try:
+        return sj.TuneOptions(**fields)
+    except (TypeError, ValueError) as error:
+        raise SystemExit(f"configuration {json.dumps(config)}: {error}") from None
 
 
 def _count_evaluations(counts: dict) -> None:
@@ -91,6 +106,7 @@ def main() -> None:
         configs.append(config)
     for config in configs:  # every key checked before the first run
         _apply(_apply(config))
+        _options(config)
     import throughput
 
     import sostiae_jax as sj
@@ -106,7 +122,7 @@ def main() -> None:
             previous = _apply(config)
             counts.clear()
             start, start_cpu = time.perf_counter(), time.process_time()
-            results = sj.tune_cases(cases)
+            results = sj.tune_cases(cases, _options(config))
             if round_:
                 wall[i].append(time.perf_counter() - start)
                 cpu[i].append(time.process_time() - start_cpu)

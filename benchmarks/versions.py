@@ -6,11 +6,12 @@
     python benchmarks/versions.py --cache /tmp/caches /tmp/ref . /tmp/ref .
 
 For each checkout: set (a) of throughput.py (264 cases, PID, the default options; ``--cases N``
-repeats it to N cases), the first call in a fresh process (compiles included) and the second
-(warm; ``--once``: no second call), and the sum of the objectives. No persistent compile cache,
-unless ``--cache DIR``: each checkout then keeps its own in ``DIR/<n>`` (n its position in the
-list's distinct checkouts), so a checkout's second run in the list meets a warm cache. Uses only
-``make_case`` and ``tune_cases``, which every version has.
+repeats it to N cases; ``--set b``: the 38 cases of set (b), built by the checkout under test,
+which older checkouts may lack), the first call in a fresh process (compiles included) and the
+second (warm; ``--once``: no second call), and the sum of the objectives. No persistent compile
+cache, unless ``--cache DIR``: each checkout then keeps its own in ``DIR/<n>`` (n its position
+in the list's distinct checkouts), so a checkout's second run in the list meets a warm cache.
+Set (a) uses only ``make_case`` and ``tune_cases``, which every version has.
 """
 
 from __future__ import annotations
@@ -30,7 +31,11 @@ plants = [([1.0], [1.0, 1.0]), ([1.0], [1.0, 2.0, 1.0]), ([1.0], [1.0, 3.0, 3.0,
 ts = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 7.0, 10.0)
 po = (0.5, 1.0, 2.0, 3.0, 5.0, 7.0, 10.0, 12.0, 15.0, 20.0, 25.0)
 cases = [sj.make_case(p, t, o, "PID") for p in plants for t in ts for o in po]
-count = int(sys.argv[3]); cases = (cases * (count // len(cases) + 1))[:count]
+if sys.argv[5] == "b":  # throughput.py's set (b), built by the checkout under test
+    sys.path.append(sys.argv[6])
+    import throughput
+    cases = throughput._cases(throughput.rows_b())
+count = int(sys.argv[3]) or len(cases); cases = (cases * (count // len(cases) + 1))[:count]
 t0 = time.perf_counter(); r = sj.tune_cases(cases); first = time.perf_counter() - t0
 second = float("nan")
 if sys.argv[4] == "twice":
@@ -43,7 +48,8 @@ print(json.dumps({"checkout": sys.argv[1], "module": sj.__file__, "first_s": fir
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkouts", nargs="*", default=["."])
-    parser.add_argument("--cases", type=int, default=264, help="cases of set (a), repeated")
+    parser.add_argument("--cases", type=int, default=0, help="cases, repeated (default: the set)")
+    parser.add_argument("--set", default="a", choices=["a", "b"], help="throughput.py's set")
     parser.add_argument("--once", action="store_true", help="only the first call")
     parser.add_argument("--cache", default="", help="a persistent compile cache per checkout")
     args = parser.parse_args()
@@ -62,6 +68,8 @@ def main() -> None:
                 cache,
                 str(args.cases),
                 "once" if args.once else "twice",
+                args.set,
+                os.path.dirname(os.path.abspath(__file__)),
             ],
             capture_output=True,
             text=True,
@@ -71,7 +79,11 @@ def main() -> None:
         )
         rows.append(json.loads(run.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), flush=True)
-    print(f"\n{args.cases} cases" + (f", persistent caches in {args.cache}" if args.cache else ""))
+    count = args.cases or {"a": 264, "b": 38}[args.set]
+    print(
+        f"\nset ({args.set}), {count} cases"
+        + (f", persistent caches in {args.cache}" if args.cache else "")
+    )
     print("\n| checkout | first call s | second call s | sum of objectives |\n|---|---|---|---|")
     for row in rows:
         print(

@@ -30,6 +30,7 @@ from .case import Case, TuneOptions, gain_scale
 from .controller import structure_flags
 from .gauss_newton import Members
 from .grid import LIGHT_DAMPING, Grid, reporting_grid, resolving_step, search_grid
+from .lanes import delay_block
 from .loop import PlantArrays
 from .objective import GridArrays, KernelSpec, model_samples, model_weights
 from .plant import Plant, _realise
@@ -385,6 +386,7 @@ def _grid_batch(members: list[Member], scales: np.ndarray, role: str, key: tuple
         kind=kind,
         n_steps=n_steps,
         ring=_pow2(max(g.delay_steps for g in grids) + 2) if kind == "delay" else 0,
+        block=delay_block([g.delay_steps for g in grids]) if kind == "delay" else 0,
         substeps=substeps,
         max_delay=max(delay_steps) if kind == "sampled" else 0,
         use_load=use_load,

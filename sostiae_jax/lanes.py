@@ -11,8 +11,9 @@ The matrix exponential is a degree-12 Taylor polynomial (Paterson-Stockmeyer, 5 
 scaling to ``||X||_1 <= 1/2`` (truncation below 2e-14), followed by per-lane squarings.
 
 :func:`continuous_response_lanes` matches :func:`sostiae_jax.simulate.continuous_response` (the
-reference kernel, built on ``jax.scipy.linalg.expm``) to rounding; the tests check both against
-python-control.
+reference kernel, built on ``jax.scipy.linalg.expm``) to rounding, and
+:func:`delay_response_lanes` matches :func:`sostiae_jax.simulate.delay_response` (the loop with
+an input dead time); the tests check them against the reference kernels and python-control.
 """
 
 from __future__ import annotations
@@ -23,10 +24,18 @@ import jax
 import jax.numpy as jnp
 
 from .controller import continuous_law
-from .loop import continuous_loop
+from .loop import continuous_loop, delay_loop
 from .simulate import STATE_CLIP, LaneArrays
 
-__all__ = ["expm_lanes", "default_block", "continuous_response_lanes", "TAYLOR_NORM"]
+__all__ = [
+    "expm_lanes",
+    "default_block",
+    "continuous_response_lanes",
+    "delay_block",
+    "delay_response_lanes",
+    "TAYLOR_NORM",
+    "MAX_DELAY_BLOCK",
+]
 
 #: Lanes are scaled by 2^-s until their 1-norm is at most this before the Taylor polynomial.
 TAYLOR_NORM = 0.5
@@ -162,3 +171,120 @@ def continuous_response_lanes(
     # materialise the responses once: every consumer (criterion, model, Jacobian) reads them
     values = jax.lax.optimization_barrier(values[: n_steps + 1])
     return values[:, 0], (values[:, 1] if with_u else None), ok
+
+
+#: Most steps per block of :func:`delay_response_lanes`. Blocks of 8 (where the dead times
+#: allow) and 4 ran a polish evaluation of set (b)'s dead-time chunk (16 lanes, 6145 samples)
+#: in 13.1 / 14.4 ms against 20.8 ms by the reference kernel, a refinement evaluation (48
+#: lanes, 1281 samples, blocks of 4) in 8.3 ms against 10.6 ms; blocks of 16 gained nothing
+#: more (2026-12-15, this machine). With the block's steps written out in the loop body
+#: instead of an inner scan, XLA fused the steps' chain and recomputed it: blocks of 4 and 8
+#: were slower than the reference.
+MAX_DELAY_BLOCK = 8
+
+
+def delay_block(delay_steps) -> int:
+    """Steps per block of :func:`delay_response_lanes` for a batch whose shortest dead time is
+    ``min(delay_steps)`` steps: the largest power of two not above it, at most
+    :data:`MAX_DELAY_BLOCK`."""
+    shortest = max(1, int(min(delay_steps)))
+    return min(MAX_DELAY_BLOCK, 1 << (shortest.bit_length() - 1))
+
+
+def _delay_parts(lane: LaneArrays, gains, exo):
+    """One lane's ``[[F, G, 0, H r], [0, 0, 1, 0], 0, 0]`` (as in
+    :func:`sostiae_jax.simulate.delay_response`), its rows of ``u`` and ``y`` and the jump of
+    ``z`` at ``t = L`` for the setpoint step ``r``."""
+    law = continuous_law(gains, lane.ideal, lane.filtered, lane.tf, lane.b, lane.c, xp=jnp)
+    loop = delay_loop(lane.plant, law, xp=jnp)
+    ns = loop.f.shape[0]
+    big = jnp.zeros((ns + 3, ns + 3))
+    big = big.at[:ns, :ns].set(loop.f).at[:ns, ns].set(loop.g)
+    big = big.at[:ns, ns + 2].set(loop.h * exo[0]).at[ns, ns + 1].set(1.0)
+    return big, loop.u_row, loop.y_row, loop.jump * exo[0]
+
+
+def delay_response_lanes(
+    lanes: LaneArrays,
+    gains: jax.Array,
+    exo: jax.Array,
+    n_steps: int,
+    ring: int,
+    block: int,
+    with_u: bool = False,
+) -> tuple[jax.Array, jax.Array | None, jax.Array]:
+    """Responses of ``B`` loops with an input dead time to constant steps, batch last.
+
+    The recursion of :func:`sostiae_jax.simulate.delay_response`, step for step, in blocks of
+    ``block`` steps (static, at most the batch's shortest ``delay_steps``: see
+    :func:`delay_block`): within a block the plant's delayed input is known from the delay line
+    (it left the controller at least ``block`` steps before), so a block reads the delay line
+    once, computes the forcing of all its steps at once, runs only ``z[k+1] = phi z[k] +
+    forcing[k]`` in sequence (an inner scan), then the outputs of all its steps at once, and
+    writes its block of the line once. ``ring`` (static) exceeds the largest ``delay_steps``,
+    as there. Returns ``(y (n_steps+1, B), u (n_steps+1, B) or None, ok (B,))``.
+    """
+    big, u_row, y_row, jump = jax.vmap(_delay_parts, out_axes=-1)(lanes, gains, exo)
+    ns = u_row.shape[0] - 2
+    transition, ok = expm_lanes(big * lanes.h)
+    transition = jax.lax.optimization_barrier(transition)
+    phi = transition[:ns, :ns]
+    gamma_w, gamma_s, gamma_c = (transition[:ns, ns + i] for i in range(3))
+    r, d = exo[:, 0], exo[:, 1]
+    delay = lanes.delay_steps.astype(jnp.int32)
+    length = -(-ring // block) * block  # a whole number of blocks: a block never wraps
+    offsets = jnp.arange(block, dtype=jnp.int32)
+
+    phi_jump = _mv(phi, jump)  # phi z_plus = phi z + phi jump at t = L
+
+    def row(weights, z, w):
+        """``weights . [z, w, r]`` for states ``z (..., ns, B)`` and ``w (..., B)``."""
+        acc = weights[ns] * w + weights[ns + 1] * r
+        for j in range(ns):
+            acc = acc + weights[j] * z[..., j, :]
+        return acc
+
+    def delayed(line, samples):
+        """``line[samples]`` per lane, 0 before the first sample; samples ``(block, B)``."""
+        index = jnp.mod(samples, length)
+        return jnp.where(samples >= 0, jnp.take_along_axis(line, index, axis=0), 0.0)
+
+    def body(carry, start):
+        z, v_minus, v_plus = carry
+        k = start + offsets[:, None]  # (block, B)
+        w_minus, w_plus = delayed(v_minus, k - delay), delayed(v_plus, k - delay)
+        # (u + d)(0-) = 0: the steps start at t = 0
+        first = jnp.where(start == 0, 0.0, row(u_row, z, w_minus[0]) + d)
+        # the left limit at the end of each step; a dead time of exactly `block` steps reads
+        # at the block's last step the sample this block writes first
+        end = k + 1 - delay
+        w_end = jnp.where(end == start, first[None], delayed(v_minus, end))
+        at_delay = jnp.where(k == delay, 1.0, 0.0)[:, None]  # (block, 1, B)
+        forcing = (  # everything of z[k+1] but phi z[k], for the block's steps at once
+            gamma_w * w_plus[:, None]
+            + gamma_s * ((w_end - w_plus) / lanes.h)[:, None]
+            + gamma_c
+            + at_delay * phi_jump
+        )
+
+        def advance(z, force):  # z[k] before the jump: the only sequential part
+            return jnp.clip(_mv(phi, z) + force, -STATE_CLIP, STATE_CLIP), z
+
+        z, states = jax.lax.scan(advance, z, forcing)  # states (block, ns, B)
+        plus = states + at_delay * jump
+        u_block = row(u_row, plus, w_plus)
+        lefts = row(u_row, states, w_minus) + d
+        lefts = jnp.concatenate([first[None], lefts[1:]])
+        slot = (jnp.mod(start, length), jnp.int32(0))
+        v_minus = jax.lax.dynamic_update_slice(v_minus, lefts, slot)
+        v_plus = jax.lax.dynamic_update_slice(v_plus, u_block + d, slot)
+        return (z, v_minus, v_plus), (row(y_row, plus, w_plus), u_block)
+
+    count = gains.shape[0]
+    init = (jnp.zeros((ns, count)), jnp.zeros((length, count)), jnp.zeros((length, count)))
+    n_blocks = -(-(n_steps + 1) // block)
+    starts = jnp.arange(n_blocks, dtype=jnp.int32) * block
+    _, (ys, us) = jax.lax.scan(body, init, starts)
+    y = ys.reshape(n_blocks * block, count)[: n_steps + 1]
+    u = us.reshape(n_blocks * block, count)[: n_steps + 1] if with_u else None
+    return y, u, ok

@@ -42,7 +42,7 @@ import numpy as np
 
 from ._setup import jit
 from .controller import continuous_law, frequency_response, high_frequency_gain, sampled_law
-from .lanes import continuous_response_lanes
+from .lanes import continuous_response_lanes, delay_response_lanes
 from .simulate import LaneArrays, continuous_response, delay_response, sampled_response
 
 __all__ = [
@@ -73,11 +73,13 @@ class KernelSpec(NamedTuple):
     """What a compiled program simulates (all static).
 
     ``kind``: ``"lanes"`` (no dead time, batch-last kernel), ``"delay"`` or ``"sampled"``;
-    ``n_steps``: grid length; ``ring``: delay-line length (delay kernel); ``substeps`` and
+    ``n_steps``: grid length; ``ring``: delay-line length (delay kernel); ``block``: steps per
+    block of the batch-last delay kernel (:func:`sostiae_jax.lanes.delay_block`; 0: the
+    reference kernel, ``vmap``-ped); ``substeps`` and
     ``max_delay``: steps per period and the longest dead time in periods (sampled kernel);
     ``use_load``, ``use_u``, ``use_freq``, ``use_noise``: which optional blocks exist;
-    ``reference``: simulate loops without dead time by the reference kernel (differentiable by
-    ``jax.grad``) instead of the batch-last one; ``model_steps``: if not 0, :func:`linearise`
+    ``reference``: simulate by the reference kernels (differentiable by ``jax.grad``) instead of
+    the batch-last ones; ``model_steps``: if not 0, :func:`linearise`
     simulates the Gauss-Newton model's points on a grid of that many steps of ``stride`` grid
     steps each (see :func:`linearise`).
     """
@@ -93,6 +95,7 @@ class KernelSpec(NamedTuple):
     use_noise: bool = False
     reference: bool = False
     model_steps: int = 0
+    block: int = 0
 
 
 class GridArrays(NamedTuple):
@@ -136,6 +139,8 @@ def responses(lanes: LaneArrays, gains, exo, spec: KernelSpec, with_u: bool):
     """``(y (N+1, M), u (N+1, M) or None, ok (M,))`` of ``M`` lanes by the kernel of ``spec``."""
     if spec.kind == "lanes" and not spec.reference:
         return continuous_response_lanes(lanes, gains, exo, spec.n_steps, with_u)
+    if spec.kind == "delay" and spec.block and not spec.reference:
+        return delay_response_lanes(lanes, gains, exo, spec.n_steps, spec.ring, spec.block, with_u)
     if spec.kind == "lanes":
         run = partial(continuous_response, n_steps=spec.n_steps)
     elif spec.kind == "delay":

@@ -2,8 +2,9 @@
 
 Pure JAX on fixed shapes (no Python objects, no exceptions), meant to be ``vmap``-ped over lanes
 and ``jit``-ted by the caller, and differentiable (``jax.grad``, ``jax.jvp``) in the gains and
-the plant arrays: they build on ``jax.scipy.linalg.expm``. The fast path for loops without a
-dead time is :mod:`sostiae_jax.lanes`, which matches :func:`continuous_response` to rounding.
+the plant arrays: they build on ``jax.scipy.linalg.expm``. The fast paths (batch last) are in
+:mod:`sostiae_jax.lanes`: for loops without a dead time, matching :func:`continuous_response` to
+rounding, and with one, matching :func:`delay_response`.
 
 Every simulator takes a :class:`LaneArrays` (one loop), ``gains = [Kp, Ki, Kd]``, ``exo = [r,
 d]`` (constant setpoint and load steps for ``t > 0``) and the grid length, and returns ``(y, u)``

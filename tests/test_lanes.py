@@ -1,13 +1,14 @@
 """The batch-last kernel against SciPy's expm and python-control's step responses."""
 
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-from reference import stack
+from reference import lane, stack
 from test_simulate import (
     CONTINUOUS,
     DIVERGING,
@@ -18,7 +19,7 @@ from test_simulate import (
 )
 
 import sostiae_jax  # noqa: F401  (enables float64)
-from sostiae_jax import lanes
+from sostiae_jax import lanes, simulate
 
 _expm = jax.jit(lanes.expm_lanes, static_argnames="max_squarings")
 
@@ -123,3 +124,75 @@ def test_y_alone_without_u_matches_python_control(batch):
 
 def test_default_block():
     assert lanes.default_block(1024) == 4 and lanes.default_block(1025) == 32
+
+
+# --- the batch-last dead-time kernel against the reference kernel ----------------------------
+
+#: (plant, structure, tf, gains, b, c): every kind of law and 2-DOF weighting, one unstable pair
+DELAY_LOOPS = [
+    (([1], [1, 1]), "PI", 0.0, (0.5, 0.5, 0.0), 1.0, 1.0),
+    (([1], [1, 1]), "PI", 0.0, (0.5, 0.5, 0.0), 0.5, 1.0),
+    (([1], [1, 2, 1]), "PID", 0.0, (1.0, 0.6, 0.5), 1.0, 1.0),  # the ideal derivative's jump
+    (([1], [1, 2, 1]), "PID", 0.0, (1.0, 0.6, 0.5), 0.5, 0.0),
+    (([1], [1, 2, 1]), "PIDF", 0.05, (1.2, 0.5, 0.4), 1.0, 0.5),
+    (([1, 0.5], [1, 1]), "PIDF", 0.1, (0.4, 0.3, 0.1), 1.0, 1.0),  # biproper
+    (([1], [1, 1]), "PI", 0.0, (100.0, 100.0, 0.0), 1.0, 1.0),  # diverging: clipped, finite
+]
+DELAY_STEPS = 600
+DELAY_RING = 128
+
+
+def _delay_batch(dead_steps):
+    from sostiae_jax.plant import as_plant
+
+    loops, gains = [], []
+    for (plant, structure, tf, g, b, c), steps in zip(
+        DELAY_LOOPS, itertools.cycle(dead_steps), strict=False
+    ):
+        p = as_plant(plant)
+        loops.append(lane(p, structure, tf, b, c, 0.01, steps, pad=2 - p.order))
+        gains.append(g)
+    count = len(loops)
+    exo = np.array([RUNS["setpoint"]] * count + [RUNS["load"]] * count)
+    return stack(loops + loops), jnp.asarray(np.array(gains * 2, dtype=float)), jnp.asarray(exo)
+
+
+@functools.cache
+def _delay_kernels(block):
+    reference = jax.jit(
+        jax.vmap(functools.partial(simulate.delay_response, n_steps=DELAY_STEPS, ring=DELAY_RING))
+    )
+    ours = jax.jit(
+        functools.partial(
+            lanes.delay_response_lanes,
+            n_steps=DELAY_STEPS,
+            ring=DELAY_RING,
+            block=block,
+            with_u=True,
+        )
+    )
+    return reference, ours
+
+
+@pytest.mark.parametrize(
+    "dead_steps, block",
+    [((1, 2, 3, 5, 50), 1), ((2, 3, 7), 2), ((4, 9, 13, 100), 4), ((8, 9, 13, 100), 8)],
+)
+def test_delay_response_lanes_is_the_reference_kernel(dead_steps, block):
+    # block = the shortest dead time reads the sample its block writes first (the last row)
+    assert lanes.delay_block(dead_steps) == block
+    arrays, gains, exo = _delay_batch(dead_steps)
+    reference, ours = _delay_kernels(block)
+    y_ref, u_ref = (np.asarray(x) for x in reference(arrays, gains, exo))
+    y, u, ok = (np.asarray(x) for x in ours(arrays, gains, exo))
+    assert y.shape == u.shape == (DELAY_STEPS + 1, gains.shape[0]) and np.all(ok)
+    scale = np.maximum(1.0, np.abs(y_ref.T).max(axis=0))
+    np.testing.assert_allclose(y, y_ref.T, rtol=1e-10, atol=1e-10 * scale.max())
+    scale = np.maximum(1.0, np.abs(u_ref.T).max(axis=0))
+    np.testing.assert_allclose(u, u_ref.T, rtol=1e-10, atol=1e-10 * scale.max())
+    assert np.all(np.isfinite(y)) and np.max(np.abs(y)) > 1e6  # the diverging lane
+
+
+def test_delay_block_is_a_power_of_two_within_the_shortest_dead_time():
+    assert [lanes.delay_block([m]) for m in (1, 2, 3, 4, 7, 8, 9, 100)] == [1, 2, 2, 4, 4, 8, 8, 8]
+    assert lanes.delay_block([12, 5, 40]) == 4
