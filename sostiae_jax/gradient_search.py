@@ -521,11 +521,11 @@ def _hop(search: _Search, chosen: np.ndarray, value: np.ndarray) -> np.ndarray:
         points = hop_points(chunk, options, chosen, round_)
         refined, decided, _ = search.refine_best(points, count, keep_first=False)
         candidates = refined.transpose(1, 0, 2)
-        candidate, stable = _select(chunk, candidates, decided.T)
-        best_stable = np.min(np.where(stable_candidates(chunk, candidates), decided.T, np.inf), 1)
-        better = stable & (best_stable < value)
+        # the candidate is the round's least-loss stable one, if any
+        candidate, stable, loss = _select(chunk, candidates, decided.T)
+        better = stable & (loss < value)
         chosen = np.where(better[:, None], candidate, chosen)
-        value = np.where(better, best_stable, value)
+        value = np.where(better, loss, value)
     return chosen
 
 
@@ -537,19 +537,20 @@ def search_chunk_optax(chunk: Chunk, options: TuneOptions) -> OptaxOutcome:
     screened = np.clip(starts[:, None, :], chunk.lower[None], chunk.upper[None])  # (S, P, 3)
     count = min(options.refine, starts.shape[0])
     refined, decided, screen_loss = search.refine_best(screened, count, keep_first=True)
-    chosen, any_stable = _select(chunk, refined.transpose(1, 0, 2), decided.T)
+    chosen, any_stable, value = _select(chunk, refined.transpose(1, 0, 2), decided.T)
     if not np.all(any_stable):  # fall back on the screened points for those problems
         # a custom objective was screened on the reporting grid already
         report = screen_loss if search.custom else objective_values(chunk, "report", screened)
-        fallback, fallback_stable = _select(chunk, screened.transpose(1, 0, 2), report.T)
+        fallback, fallback_stable, fallback_value = _select(
+            chunk, screened.transpose(1, 0, 2), report.T
+        )
         use = ~any_stable & fallback_stable
         chosen = np.where(use[:, None], fallback, chosen)
+        value = np.where(use, fallback_value, value)
         any_stable = any_stable | fallback_stable
     if chunk.hard and options.hops > 0:
         if search.custom:
             value = search.lookup(chosen)[0]
-        else:
-            value = objective_values(chunk, "report", chosen[None])[0]
         value = np.where(any_stable, value, np.inf)
         chosen = _hop(search, chosen, value)
         any_stable = any_stable | stable_candidates(chunk, chosen[:, None, :])[:, 0]

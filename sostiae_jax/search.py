@@ -286,14 +286,16 @@ def stable_candidates(chunk: Chunk, candidates: np.ndarray) -> np.ndarray:
 
 
 def _select(chunk: Chunk, candidates: np.ndarray, losses: np.ndarray):
-    """Per problem, the candidate ``(P, C, 3)`` of least loss among the stable ones, and
-    whether there was one (else the least-loss candidate)."""
+    """Per problem, the candidate ``(P, C, 3)`` of least loss ``(P, C)`` among the stable
+    ones, whether there was one (else the least-loss candidate), and the picked candidate's
+    loss (``inf`` where it is not finite)."""
     stable = stable_candidates(chunk, candidates)
     finite = np.where(np.isfinite(losses), losses, np.inf)
     ranked = np.where(stable, finite, np.inf)
     any_stable = np.isfinite(ranked).any(axis=1)
     pick = np.where(any_stable, ranked.argmin(axis=1), finite.argmin(axis=1))
-    return candidates[np.arange(chunk.size), pick], any_stable
+    rows = np.arange(chunk.size)
+    return candidates[rows, pick], any_stable, finite[rows, pick]
 
 
 def _refine_best(chunk: Chunk, points: np.ndarray, count: int, iterations: int):
@@ -326,16 +328,11 @@ def _hop(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, value: np.ndarr
         points = hop_points(chunk, options, chosen, round_)
         refined, decided, spent = _refine_best(chunk, points, count, options.iterations)
         evaluations += spent
-        candidate, stable = _select(chunk, refined.transpose(1, 0, 2), decided.T)
-        better = stable & (
-            np.min(
-                np.where(stable_candidates(chunk, refined.transpose(1, 0, 2)), decided.T, np.inf),
-                axis=1,
-            )
-            < value
-        )
+        # the candidate is the round's least-loss stable one, if any
+        candidate, stable, loss = _select(chunk, refined.transpose(1, 0, 2), decided.T)
+        better = stable & (loss < value)
         chosen = np.where(better[:, None], candidate, chosen)
-        value = np.where(better, objective_values(chunk, "report", chosen[None])[0], value)
+        value = np.where(better, loss, value)
     return chosen, evaluations
 
 
@@ -354,15 +351,18 @@ def search_chunk(chunk: Chunk, options: TuneOptions) -> SearchOutcome:
     theta = screened[pick, np.arange(chunk.size)[None, :]]
     refined, _, evaluations = refine(chunk, "search", theta, options.iterations)
     decided = objective_values(chunk, "report", refined)  # (R, P) on the grid that decides
-    chosen, any_stable = _select(chunk, refined.transpose(1, 0, 2), decided.T)
+    # value: the chosen point's objective on the reporting grid
+    chosen, any_stable, value = _select(chunk, refined.transpose(1, 0, 2), decided.T)
     if not np.all(any_stable):  # fall back on the screened points for those problems
         screened_report = objective_values(chunk, "report", screened)
-        fallback, fallback_stable = _select(chunk, screened.transpose(1, 0, 2), screened_report.T)
+        fallback, fallback_stable, fallback_value = _select(
+            chunk, screened.transpose(1, 0, 2), screened_report.T
+        )
         use = ~any_stable & fallback_stable
         chosen = np.where(use[:, None], fallback, chosen)
+        value = np.where(use, fallback_value, value)
         any_stable = any_stable | fallback_stable
     if chunk.hard and options.hops > 0:
-        value = objective_values(chunk, "report", chosen[None])[0]
         value = np.where(any_stable, value, np.inf)
         chosen, spent = _hop(chunk, options, chosen, value)
         evaluations += spent
