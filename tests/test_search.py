@@ -155,3 +155,25 @@ def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
     for key in ("kp", "ki", "kd"):
         np.testing.assert_allclose(getattr(tiled, key), getattr(whole, key), rtol=2e-5, atol=1e-9)
     np.testing.assert_allclose(tiled.objective, whole.objective, rtol=2e-7)
+
+
+@pytest.mark.parametrize("kind", ["delay", "sampled"])
+def test_tiles_of_dead_time_and_sampled_chunks_change_no_result(monkeypatch, kind):
+    # the tiles gather every array of the chunk's kernel (delay line, controller period)
+    import sostiae_jax.search as search
+
+    extra = {"delay": 0.3} if kind == "delay" else {"sample_time": 0.1}
+    cases = [
+        sj.make_case(plant, ts, 2.0, "PI", **extra)
+        for plant, ts in ((([1], [1, 1]), 3.0), (([1], [1, 2, 1]), 4.0), (([2], [1, 3, 2]), 5.0))
+    ]
+    monkeypatch.setattr(search, "REFINE_TILE", 10**6)
+    monkeypatch.setattr(search, "POLISH_TILE", 10**6)
+    whole = sj.tune_cases(cases)
+    monkeypatch.setattr(search, "REFINE_TILE", 5)
+    monkeypatch.setattr(search, "POLISH_TILE", 3)
+    tiled = sj.tune_cases(cases)
+    for key in ("kp", "ki"):
+        np.testing.assert_allclose(getattr(tiled, key), getattr(whole, key), rtol=2e-5, atol=1e-9)
+    np.testing.assert_allclose(tiled.objective, whole.objective, rtol=2e-7)
+    assert all(r.stable for r in tiled)
