@@ -43,10 +43,9 @@ def criterion_value(criterion: str, t: np.ndarray, error: np.ndarray) -> float:
     return float(np.trapezoid(integrand, t))
 
 
-def _final_value(case, gains: np.ndarray) -> float:
-    """The closed loop's DC gain from the setpoint, ``G F / (1 + G C)`` at ``s -> 0``."""
-    omega = 1e-9 / case.ts
-    law = law_for(
+def _law(case, gains: np.ndarray):
+    """The controller law of ``case`` at ``gains``."""
+    return law_for(
         gains,
         case.structure,
         case.tf,
@@ -54,6 +53,11 @@ def _final_value(case, gains: np.ndarray) -> float:
         case.setpoint_weight,
         case.derivative_weight,
     )
+
+
+def _final_value(case, law) -> float:
+    """The closed loop's DC gain from the setpoint, ``G F / (1 + G C)`` at ``s -> 0``."""
+    omega = 1e-9 / case.ts
     if case.sample_time:
         point = np.exp(1j * omega * case.sample_time)
         plant = case.plant.sampled_frequency_response(case.sample_time, np.array([omega]))[0]
@@ -88,7 +92,9 @@ class _Figures:
         t = np.zeros((len(members), length))
         for i, grid in enumerate(grids):
             t[i, : grid.n_steps + 1] = grid.times
-        finals = np.array([_final_value(c, g) for c, g in zip(cases, gains, strict=True)])
+        #: each lane's law at its gains (Kd = 0 for PI), for the final value and the noise gain
+        self.laws = [_law(c, g) for c, g in zip(cases, gains, strict=True)]
+        finals = np.array([_final_value(c, law) for c, law in zip(cases, self.laws, strict=True)])
         counts = np.array([g.n_steps + 1 for g in grids])
         self.step = step_info(t, runs[0].T, finals, count=counts)
 
@@ -121,14 +127,7 @@ def _member_result(
     gains = np.array([kp, ki, kd])
     stable = bool(figures.stable[lane])
     robust = figures.margin(lane)
-    law = law_for(
-        gains,
-        case.structure,
-        case.tf,
-        case.sample_time,
-        case.setpoint_weight,
-        case.derivative_weight,
-    )
+    law = figures.laws[lane]
     noise_gain = float(high_frequency_gain(law, bool(case.sample_time)))
     load_iae = float(np.trapezoid(np.abs(y_load), t))
     objective = criterion_value(case.criterion, t, y_target - y) + case.load_weight * load_iae
