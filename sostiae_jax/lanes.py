@@ -173,13 +173,13 @@ def continuous_response_lanes(
     return values[:, 0], (values[:, 1] if with_u else None), ok
 
 
-#: Most steps per block of :func:`delay_response_lanes`. Blocks of 8 (where the dead times
-#: allow) and 4 ran a polish evaluation of set (b)'s dead-time chunk (16 lanes, 6145 samples)
-#: in 13.1 / 14.4 ms against 20.8 ms by the reference kernel, a refinement evaluation (48
-#: lanes, 1281 samples, blocks of 4) in 8.3 ms against 10.6 ms; blocks of 16 gained nothing
-#: more (2026-12-15, this machine). With the block's steps written out in the loop body
-#: instead of an inner scan, XLA fused the steps' chain and recomputed it: blocks of 4 and 8
-#: were slower than the reference.
+#: Most steps per block of :func:`delay_response_lanes`. Set (b)'s dead-time chunk
+#: (``benchmarks/step_timing.py --set b``, 2026-12-15, against the reference kernel): a polish
+#: evaluation (16 lanes x 6145 samples, blocks of 8) 13.2 ms against 20.1 ms, a refinement
+#: evaluation (3 x 16 lanes x 1281 samples, blocks of 4) 8.1 ms against 10.7 ms; blocks of 16
+#: gained nothing more. With the block's steps written out in the loop body instead of an inner
+#: scan, XLA fused the steps' chain and recomputed it: blocks of 4 and 8 were slower than the
+#: reference kernel.
 MAX_DELAY_BLOCK = 8
 
 
@@ -234,7 +234,6 @@ def delay_response_lanes(
     delay = lanes.delay_steps.astype(jnp.int32)
     length = -(-ring // block) * block  # a whole number of blocks: a block never wraps
     offsets = jnp.arange(block, dtype=jnp.int32)
-
     phi_jump = _mv(phi, jump)  # phi z_plus = phi z + phi jump at t = L
 
     def row(weights, z, w):

@@ -153,15 +153,15 @@ class _Tile:
     """Some lanes (flattened ``(point, problem)`` indices) of a single-group chunk, with their
     arrays gathered (on the host: an eager gather would compile per leaf) and placed."""
 
-    def __init__(self, batch, lanes: np.ndarray, size: int):
+    def __init__(self, batch, lanes: np.ndarray, problems: int):
         self.lanes = lanes
-        problems = lanes % size
+        owner = lanes % problems  # the problem of each lane
         self.arrays = jax.tree_util.tree_map(
-            lambda leaf: jax.device_put(np.asarray(leaf)[problems]), batch.arrays
+            lambda leaf: jax.device_put(np.asarray(leaf)[owner]), batch.arrays
         )
-        self.weights = jax.device_put(batch.weights[:, problems])
+        self.weights = jax.device_put(batch.weights[:, owner])
         self.quadratic = (
-            None if batch.quadratic is None else jax.device_put(batch.quadratic[:, problems])
+            None if batch.quadratic is None else jax.device_put(batch.quadratic[:, owner])
         )
 
 
@@ -175,7 +175,8 @@ def refine(
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Projected Gauss-Newton from theta ``(G, P, 3)`` on the ``role`` grid (``tolerance``,
     ``patience``: see :func:`~sostiae_jax.gauss_newton.projected_gauss_newton`); chunks of
-    single-lane problems longer than a tile run in tiles (:data:`REFINE_TILE`).
+    single-lane problems longer than a tile run in tiles (:data:`REFINE_TILE`, and
+    :data:`POLISH_TILE` on the reporting grid).
 
     Returns ``(theta (G, P, 3), f (G, P), evaluations)``.
     """
@@ -231,16 +232,15 @@ def refine(
         check()
         live = np.nonzero(active)[0]
         touched = [tile for tile in tiles if active[tile.lanes].any()]
+        batch = chunk.groups[0].batch(role)
         if not tiles or len(touched) > -(-live.size // size):  # (re)pack the active lanes
-            batch = chunk.groups[0].batch(role)
             tiles[:] = [_Tile(batch, lanes, chunk.size) for lanes in pack_tiles(live, size)]
             touched = list(tiles)
-        spec = chunk.groups[0].batch(role).spec
         outputs = [  # dispatched together: the device runs one while Python sends the next
             linearise_step(
                 tile.arrays,
                 _put(flat[tile.lanes][None]),
-                spec,
+                batch.spec,
                 tile.weights,
                 tile.quadratic,
                 lower[tile.lanes],
