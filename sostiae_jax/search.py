@@ -136,10 +136,13 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
 #: 264-case grid). Small tiles are also faster per lane: a polish evaluation (objective,
 #: linearisation and Newton step on 5121 + 2001 samples) takes 177-190 us per lane at 48-96
 #: lanes and 272 us at 288, a refinement evaluation 25-28 us per lane at 192-864 lanes
-#: (``benchmarks/step_timing.py --lanes``, 2026-12-15). Chunks at most one tile long run whole,
-#: as one program of their own size.
+#: (``benchmarks/step_timing.py --lanes``, 2026-12-15). Chunks at most one tile long, or at
+#: most WHOLE_LANES lanes, run whole, as one program of their own size: a batch of 64 lanes
+#: (the largest power-of-two batch) would take two polish tiles of 48, 2 x 8.5 ms per
+#: evaluation against 11.8 ms whole (the same timings).
 REFINE_TILE = 288
 POLISH_TILE = 48
+WHOLE_LANES = 64
 
 
 def pack_tiles(live: np.ndarray, size: int) -> np.ndarray:
@@ -197,7 +200,7 @@ def refine(
     newton = role == "report"  # the polish: Newton on the interpolated model (gauss_newton)
     size = POLISH_TILE if newton else REFINE_TILE
     tiles: list[_Tile] = []
-    in_tiles = members is None and total > size
+    in_tiles = members is None and total > max(size, WHOLE_LANES)
     if members is None and not in_tiles:  # one group of single-lane problems: step on device
         device_weights = _put(tiled[0][0])
         device_quadratic = None if tiled[0][1] is None else _put(tiled[0][1])

@@ -114,6 +114,24 @@ def test_objective_values_in_blocks_of_points_change_no_result(monkeypatch):
         np.testing.assert_array_equal(getattr(blocks, key), getattr(whole, key))
 
 
+def test_chunks_of_at_most_whole_lanes_run_whole(monkeypatch):
+    # a batch of 64 lanes would take two polish tiles of 48: it runs whole
+    import sostiae_jax.search as search
+
+    shapes = []
+    original = search.linearise_step
+
+    def recording(arrays, theta, spec, *args, newton=False, **kwargs):
+        shapes.append(theta.shape)
+        return original(arrays, theta, spec, *args, newton=newton, **kwargs)
+
+    monkeypatch.setattr(search, "linearise_step", recording)
+    monkeypatch.setattr(search, "WHOLE_LANES", 4)
+    monkeypatch.setattr(search, "POLISH_TILE", 3)  # 4 lanes: at most WHOLE_LANES
+    sj.tune_batch([([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])], ts=2.5, po=1.0)
+    assert (1, 4, 3) in shapes and (1, 3, 3) not in shapes
+
+
 def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
     # a chunk longer than a tile runs in tiles of one shape, packed anew as lanes converge;
     # lanes are independent, so the results are those of evaluating the chunk whole, up to the
@@ -145,6 +163,7 @@ def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
 
     monkeypatch.setattr(search, "linearise_step", recording)
     monkeypatch.setattr(search, "projected_gauss_newton", counting)
+    monkeypatch.setattr(search, "WHOLE_LANES", 0)
     monkeypatch.setattr(search, "REFINE_TILE", 5)  # 3 points x 4 lanes: 3 tiles, then fewer
     monkeypatch.setattr(search, "POLISH_TILE", 3)  # 4 lanes: 2 tiles, then 1
     tiled = sj.tune_batch(plants, ts=2.5, po=1.0)
@@ -170,6 +189,7 @@ def test_tiles_of_dead_time_and_sampled_chunks_change_no_result(monkeypatch, kin
     monkeypatch.setattr(search, "REFINE_TILE", 10**6)
     monkeypatch.setattr(search, "POLISH_TILE", 10**6)
     whole = sj.tune_cases(cases)
+    monkeypatch.setattr(search, "WHOLE_LANES", 0)
     monkeypatch.setattr(search, "REFINE_TILE", 5)
     monkeypatch.setattr(search, "POLISH_TILE", 3)
     tiled = sj.tune_cases(cases)
