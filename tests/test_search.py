@@ -114,22 +114,30 @@ def test_objective_values_in_blocks_of_points_change_no_result(monkeypatch):
         np.testing.assert_array_equal(getattr(blocks, key), getattr(whole, key))
 
 
-def test_chunks_of_at_most_whole_lanes_run_whole(monkeypatch):
-    # a batch of 64 lanes would take two polish tiles of 48: it runs whole
+def _recorded_steps(monkeypatch) -> list:
+    """``(newton, theta shape)`` of every ``linearise_step`` call the search makes from now."""
     import sostiae_jax.search as search
 
     shapes = []
     original = search.linearise_step
 
     def recording(arrays, theta, spec, *args, newton=False, **kwargs):
-        shapes.append(theta.shape)
+        shapes.append((newton, theta.shape))
         return original(arrays, theta, spec, *args, newton=newton, **kwargs)
 
     monkeypatch.setattr(search, "linearise_step", recording)
+    return shapes
+
+
+def test_chunks_of_at_most_whole_lanes_run_whole(monkeypatch):
+    # a batch of 64 lanes would take two polish tiles of 48: it runs whole
+    import sostiae_jax.search as search
+
+    shapes = _recorded_steps(monkeypatch)
     monkeypatch.setattr(search, "WHOLE_LANES", 4)
     monkeypatch.setattr(search, "POLISH_TILE", 3)  # 4 lanes: at most WHOLE_LANES
     sj.tune_batch([([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])], ts=2.5, po=1.0)
-    assert (1, 4, 3) in shapes and (1, 3, 3) not in shapes
+    assert (True, (1, 4, 3)) in shapes and (True, (1, 3, 3)) not in shapes
 
 
 def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
@@ -144,13 +152,7 @@ def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
     monkeypatch.setattr(search, "REFINE_TILE", 10**6)  # whole chunks
     monkeypatch.setattr(search, "POLISH_TILE", 10**6)
     whole = sj.tune_batch(plants, ts=2.5, po=1.0)
-    shapes = []
-    original = search.linearise_step
-
-    def recording(arrays, theta, spec, *args, newton=False, **kwargs):
-        shapes.append((newton, theta.shape))
-        return original(arrays, theta, spec, *args, newton=newton, **kwargs)
-
+    shapes = _recorded_steps(monkeypatch)
     evaluations = []
     solver = search.projected_gauss_newton
 
@@ -161,7 +163,6 @@ def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
 
         return solver(counted, *args, **kwargs)
 
-    monkeypatch.setattr(search, "linearise_step", recording)
     monkeypatch.setattr(search, "projected_gauss_newton", counting)
     monkeypatch.setattr(search, "WHOLE_LANES", 0)
     monkeypatch.setattr(search, "REFINE_TILE", 5)  # 3 points x 4 lanes: 3 tiles, then fewer
