@@ -21,6 +21,7 @@ points, with the time for all of them in such blocks: what sets ``search.OBJECTI
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import sys
@@ -45,7 +46,6 @@ def main() -> None:
     if args.screen:
         screen(args)
         return
-    import jax
     import throughput
 
     import sostiae_jax as sj
@@ -79,12 +79,7 @@ def main() -> None:
             if lanes > shape[1]:
                 continue
             sliced = _first_lanes(call_args, lanes)
-            jax.block_until_ready(original(*sliced, **kwargs))
-            times = []
-            for _ in range(args.calls):
-                start = time.perf_counter()
-                jax.block_until_ready(original(*sliced, **kwargs))
-                times.append(time.perf_counter() - start)
+            times = _timed(functools.partial(original, *sliced, **kwargs), args.calls)
             step = "Newton (polish)" if newton else "IRLS (refine)"
             print(
                 f"| {kind} | {steps} | {shape[0]} x {lanes} | {step} | "
@@ -93,9 +88,21 @@ def main() -> None:
             )
 
 
+def _timed(call, calls: int) -> list[float]:
+    """Wall seconds of ``calls`` runs of ``call`` (each to completion), after a warm-up."""
+    import jax
+
+    jax.block_until_ready(call())
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        jax.block_until_ready(call())
+        times.append(time.perf_counter() - start)
+    return times
+
+
 def screen(args) -> None:
     """The objective of each chunk's screened points in blocks of ``args.screen`` points."""
-    import jax
     import throughput
 
     import sostiae_jax as sj
@@ -121,12 +128,7 @@ def screen(args) -> None:
             continue  # not a screen
         for block in args.screen:
             part = theta[:block]
-            jax.block_until_ready(original(arrays, part, spec))
-            times = []
-            for _ in range(args.calls):
-                start = time.perf_counter()
-                jax.block_until_ready(original(arrays, part, spec))
-                times.append(time.perf_counter() - start)
+            times = _timed(functools.partial(original, arrays, part, spec), args.calls)
             print(
                 f"| {kind} | {steps} | {points} x {shape[1]} | {block} | "
                 f"{1e3 * min(times):.2f} / {1e3 * np.median(times):.2f} | "
