@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from .controller import continuous_law
 from .loop import continuous_loop, delay_loop
-from .simulate import STATE_CLIP, LaneArrays
+from .simulate import STATE_CLIP, LaneArrays, delay_generator
 
 __all__ = [
     "expm_lanes",
@@ -192,16 +192,11 @@ def delay_block(delay_steps) -> int:
 
 
 def _delay_parts(lane: LaneArrays, gains, exo):
-    """One lane's ``[[F, G, 0, H r], [0, 0, 1, 0], 0, 0]`` (as in
-    :func:`sostiae_jax.simulate.delay_response`), its rows of ``u`` and ``y`` and the jump of
-    ``z`` at ``t = L`` for the setpoint step ``r``."""
+    """One lane's generator (:func:`sostiae_jax.simulate.delay_generator`), its rows of ``u``
+    and ``y`` and the jump of ``z`` at ``t = L`` for the setpoint step ``r``."""
     law = continuous_law(gains, lane.ideal, lane.filtered, lane.tf, lane.b, lane.c, xp=jnp)
     loop = delay_loop(lane.plant, law, xp=jnp)
-    ns = loop.f.shape[0]
-    big = jnp.zeros((ns + 3, ns + 3))
-    big = big.at[:ns, :ns].set(loop.f).at[:ns, ns].set(loop.g)
-    big = big.at[:ns, ns + 2].set(loop.h * exo[0]).at[ns, ns + 1].set(1.0)
-    return big, loop.u_row, loop.y_row, loop.jump * exo[0]
+    return delay_generator(loop, exo[0]), loop.u_row, loop.y_row, loop.jump * exo[0]
 
 
 def delay_response_lanes(

@@ -41,6 +41,7 @@ __all__ = [
     "STATE_CLIP",
     "continuous_response",
     "delay_response",
+    "delay_generator",
     "sampled_response",
     "plant_zoh",
 ]
@@ -112,6 +113,16 @@ def continuous_response(lane: LaneArrays, gains, exo, n_steps: int, block: int =
     return states @ loop.y_row + loop.y_exo @ exo, states @ loop.u_row + loop.u_exo @ exo
 
 
+def delay_generator(loop, r):
+    """``d/dt [z, w, slope, 1] = [[F, G, 0, H r], [0, 0, 1, 0], 0, 0] [z, w, slope, 1]``: the
+    loop open in the delayed input ``w``, linear between samples, over one step (``loop`` a
+    :class:`~sostiae_jax.loop.DelayLoop`, ``r`` the setpoint step)."""
+    ns = loop.f.shape[0]
+    big = jnp.zeros((ns + 3, ns + 3))
+    big = big.at[:ns, :ns].set(loop.f).at[:ns, ns].set(loop.g).at[:ns, ns + 2].set(loop.h * r)
+    return big.at[ns, ns + 1].set(1.0)
+
+
 def delay_response(lane: LaneArrays, gains, exo, n_steps: int, ring: int):
     """``(y, u)`` with the exact input dead time ``lane.delay_steps * lane.h`` (>= 1 step).
 
@@ -121,11 +132,7 @@ def delay_response(lane: LaneArrays, gains, exo, n_steps: int, ring: int):
     loop = delay_loop(lane.plant, _law(lane, gains), xp=jnp)
     r, d = exo[0], exo[1]
     ns = loop.f.shape[0]
-    # d/dt [z, w, slope, 1] = [[F, G, 0, H r], [0, 0, 1, 0], 0, 0]
-    big = jnp.zeros((ns + 3, ns + 3))
-    big = big.at[:ns, :ns].set(loop.f).at[:ns, ns].set(loop.g).at[:ns, ns + 2].set(loop.h * r)
-    big = big.at[ns, ns + 1].set(1.0)
-    transition = expm(big * lane.h)
+    transition = expm(delay_generator(loop, r) * lane.h)
     phi = transition[:ns, :ns]
     gamma_w, gamma_s, gamma_c = (
         transition[:ns, ns],
