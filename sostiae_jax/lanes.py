@@ -86,7 +86,12 @@ def expm_lanes(x: jax.Array, max_squarings: int = 60) -> tuple[jax.Array, jax.Ar
     p0 = eye + x + c[2] * x2 + c[3] * x3
     p1 = c[4] * eye + c[5] * x + c[6] * x2 + c[7] * x3
     p2 = c[8] * eye + c[9] * x + c[10] * x2 + c[11] * x3 + c[12] * x4
-    result = p0 + _mm(x4, p1 + _mm(x4, p2))
+    # Horner in x4, p0 + x4 (p1 + x4 p2), as a scan of two steps: written out, XLA fused the
+    # inner product into the outer one and recomputed it for every entry (set (b)'s chunk of
+    # order-8 plants, 11 x 11 exponentials: a refinement evaluation 10.0 -> 4.8 ms, a polish
+    # evaluation 11.7 -> 9.4 ms, `benchmarks/step_timing.py --set b`, 2026-12-15); the same
+    # products in the same order, so the results are unchanged
+    result, _ = jax.lax.scan(lambda r, p: (p + _mm(x4, r), None), p2, jnp.stack([p1, p0]))
 
     def body(carry):
         i, r = carry
