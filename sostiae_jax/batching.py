@@ -9,10 +9,10 @@ Gauss-Newton model's weights.
 
 Padding rules (so that few programs are compiled): problems to a power of two up to 64 and to
 a multiple of 32 beyond (padded with copies of the first), lanes of a group likewise, the plant
-order to a multiple of 4 (decoupled states), the search grid to a multiple of 64 steps and the
-reporting grid to 256, the delay line to a power of two. :func:`plan_chunks` orders problems by
-simulator, options and grid length before cutting chunks, so that short grids are not padded to
-the longest.
+order to the batch's highest up to 4 and to a multiple of 4 beyond (decoupled states), the
+search grid to a multiple of 64 steps and the reporting grid to 256, the delay line to a power
+of two. :func:`plan_chunks` orders problems by simulator, options and grid length before
+cutting chunks, so that short grids are not padded to the longest.
 """
 
 from __future__ import annotations
@@ -254,6 +254,21 @@ def _batch_size(count: int) -> int:
     return _pow2(count) if count <= 64 else _bucket(count, BATCH_STEP)
 
 
+#: A batch whose highest plant order is at most this keeps it; higher ones are padded to a
+#: multiple of 4. Every kernel's cost grows with the loop's states (the exponential as their
+#: cube): the paper's plants (orders 1-3) padded to 4 took the 264-case grid's second call
+#: 1.72 / 1.77 s against 1.54 / 1.57 s unpadded (min / median of 5, set (b) 1.19 / 1.23 against
+#: 1.06 / 1.12 s; ``benchmarks/search_knobs.py '{"batching.EXACT_ORDER": 0}' '{}'``,
+#: 2026-12-15), no objective moved by 1e-6; at most four more shapes to compile.
+EXACT_ORDER = 4
+
+
+def plant_states(order: int) -> int:
+    """The padded plant order of a batch whose highest order is ``order``: itself up to
+    :data:`EXACT_ORDER`, then a multiple of 4."""
+    return order if order <= EXACT_ORDER else _bucket(order, 4)
+
+
 def _pow2(value: int) -> int:
     return 1 << max(0, int(math.ceil(math.log2(max(1, value)))))
 
@@ -317,7 +332,7 @@ def _put(value, dtype=None) -> jax.Array:
 def _grid_batch(members: list[Member], scales: np.ndarray, role: str, key: tuple) -> GridBatch:
     grids = [getattr(m, role) for m in members]
     kind = members[0].kind
-    n_plant = _bucket(max(m.case.plant.order for m in members), 4)
+    n_plant = plant_states(max(m.case.plant.order for m in members))
     n_steps = _bucket(max(g.n_steps for g in grids), 64 if role == "search" else 256)
     length = n_steps + 1
     use_load, use_u, use_freq, use_noise = key[1]

@@ -50,8 +50,12 @@ def test_a_chunk_is_at_most_the_power_of_two_of_chunk_size():
     assert make_chunk(items, 4).size == 4
 
 
-@pytest.mark.parametrize("orders, padded", [((1,), 4), ((3, 4), 4), ((2, 5), 8), ((8,), 8)])
-def test_plant_order_is_padded_to_a_multiple_of_four_with_decoupled_states(orders, padded):
+@pytest.mark.parametrize(
+    "orders, padded", [((1,), 1), ((1, 3), 3), ((3, 4), 4), ((2, 5), 8), ((8,), 8), ((9,), 12)]
+)
+def test_plant_order_is_the_highest_up_to_4_then_a_multiple_of_four_with_decoupled_states(
+    orders, padded
+):
     items = _prepared(*(_case(f"1/(s+1)^{n}", ts=2.5 * n) for n in orders))
     (group,) = make_chunk(items, 256).groups
     plant = group.search.arrays.lanes.plant
