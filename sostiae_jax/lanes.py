@@ -73,6 +73,9 @@ def expm_lanes(x: jax.Array, max_squarings: int = 60) -> tuple[jax.Array, jax.Ar
     finite differences). Lanes that would need more than ``max_squarings`` are ``ok = False``.
     """
     m = x.shape[0]
+    # materialise the input: XLA would otherwise fuse its construction (the closed loop's
+    # matrix from the plant and the gains) into every product and rebuild it per entry
+    x = jax.lax.optimization_barrier(x)
     norm = jnp.max(jnp.sum(jnp.abs(x), axis=0), axis=0)
     needed = squarings_needed(norm)
     ok = jnp.isfinite(norm) & (needed <= max_squarings)
