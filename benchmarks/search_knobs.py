@@ -2,7 +2,7 @@
 
     python benchmarks/search_knobs.py \\
         '{"search.POLISH_TILE": 64, "search.POLISH_PATIENCE": 4}' '{}' --repeat 5
-    python benchmarks/search_knobs.py '{}' '{"gauss_newton.IRLS_TILE": 8}' --set b
+    python benchmarks/search_knobs.py '{}' '{"batching.EXACT_ORDER": 0}' --set b
 
 Each argument is one configuration: a JSON object mapping ``module.NAME`` (a module of the
 package) to the value the constant takes for that configuration's runs (lists become tuples);
@@ -14,8 +14,10 @@ script reports per configuration the minimum and median wall time and process CP
 second and later calls of ``tune_cases`` on set (a) or (b) of ``throughput.py``, the refinement's
 and the polish's evaluations (calls and lane-evaluations), and how its objectives compare with
 the first configuration's. Only constants that the package reads at call time take effect
-(those of :mod:`sostiae_jax.search` and :mod:`sostiae_jax.gauss_newton` do; a constant read at
-trace time changes programs, which each configuration then compiles in its first round).
+(those of :mod:`sostiae_jax.search` and :mod:`sostiae_jax.batching` do). A constant read only
+while a program is traced (``gauss_newton.MODEL_ALPHAS``, the kernels' block sizes) does *not*
+take effect: the programs compiled for the first configuration are reused, whatever the
+constant's value; compare those with ``versions.py`` on patched checkouts.
 """
 
 from __future__ import annotations
