@@ -7,12 +7,12 @@ dead time, sampled controller), and for each group one :class:`GridBatch` per gr
 reporting): the jitted arrays, the static :class:`~sostiae_jax.objective.KernelSpec` and the
 Gauss-Newton model's weights.
 
-Padding rules (so that few programs are compiled): problems to a power of two up to 64 and to
-a multiple of 32 beyond (padded with copies of the first), lanes of a group likewise, the plant
-order to the batch's highest up to 4 and to a multiple of 4 beyond (decoupled states), the
-search grid to a multiple of 64 steps and the reporting grid to 256, the delay line to a power
-of two. :func:`plan_chunks` orders problems by simulator, options and grid length before
-cutting chunks, so that short grids are not padded to the longest.
+Padding rules (so that few programs are compiled): problems to a power of two up to 8, to a
+multiple of 8 up to 64 and of 32 beyond (padded with copies of the first), lanes of a group
+likewise, the plant order to the batch's highest up to 4 and to a multiple of 4 beyond
+(decoupled states), the search grid to a multiple of 64 steps and the reporting grid to 256,
+the delay line to a power of two. :func:`plan_chunks` orders problems by simulator, options and
+grid length before cutting chunks, so that short grids are not padded to the longest.
 """
 
 from __future__ import annotations
@@ -242,16 +242,24 @@ def _bucket(value: int, step: int) -> int:
 
 #: Batches of more than 64 problems are padded to a multiple of this.
 BATCH_STEP = 32
+#: Batches of SMALL_STEP to 64 problems are padded to a multiple of this (smaller ones to a
+#: power of two): set (b)'s chunk of 18 problems ran as 32 lanes (powers of two up to 64), its
+#: second call 1.00 / 1.05 s against 0.93 / 0.98 s with 24 lanes (min / median of 5, identical
+#: objectives; ``benchmarks/search_knobs.py '{"batching.SMALL_STEP": 64}' '{}' --set b``,
+#: 2026-12-15); four more batch shapes than powers of two up to 64.
+SMALL_STEP = 8
 
 
 def _batch_size(count: int) -> int:
-    """Padded batch size: a power of two up to 64, then a multiple of :data:`BATCH_STEP` (few
-    shapes to compile, little padding: 264 cases run as one batch of 288). Padding lanes are
-    simulated like the others: multiples of 32 instead of 64 took the 264-case grid's second
-    call from 4.11-4.23 s to 3.41-4.07 s, identical objectives (2026-12-15,
-    ``benchmarks/README.md``); a chunk's lane count only matters for its last, partial chunk,
-    so big runs compile no more programs."""
-    return _pow2(count) if count <= 64 else _bucket(count, BATCH_STEP)
+    """Padded batch size: a power of two up to :data:`SMALL_STEP`, a multiple of it up to 64,
+    then a multiple of :data:`BATCH_STEP` (few shapes to compile, little padding: 264 cases run
+    as one batch of 288). Padding lanes are simulated like the others: multiples of 32 instead
+    of 64 took the 264-case grid's second call from 4.11-4.23 s to 3.41-4.07 s, identical
+    objectives (2026-12-15, ``benchmarks/README.md``); a chunk's lane count only matters for
+    its last, partial chunk, so big runs compile no more programs."""
+    if count <= SMALL_STEP:
+        return _pow2(count)
+    return _bucket(count, SMALL_STEP) if count <= 64 else _bucket(count, BATCH_STEP)
 
 
 #: A batch whose highest plant order is at most this keeps it; higher ones are padded to a

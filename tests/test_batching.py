@@ -202,9 +202,22 @@ def test_pade_is_python_controls(delay, order):
 
 
 @pytest.mark.parametrize(
-    "count, size", [(1, 1), (5, 8), (64, 64), (65, 96), (200, 224), (264, 288), (512, 512)]
+    "count, size",
+    [
+        (1, 1),
+        (3, 4),
+        (5, 8),
+        (9, 16),
+        (18, 24),
+        (41, 48),
+        (64, 64),
+        (65, 96),
+        (200, 224),
+        (264, 288),
+        (512, 512),
+    ],
 )
-def test_batch_sizes_are_powers_of_two_up_to_64_then_multiples_of_32(count, size):
+def test_batch_sizes_are_powers_of_two_to_8_multiples_of_8_to_64_then_of_32(count, size):
     from sostiae_jax.batching import _batch_size
 
     assert _batch_size(count) == size
