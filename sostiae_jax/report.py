@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .batching import Chunk, Group, Member, _put, target_on
+from .batching import Chunk, Group, Member, _put
 from .case import TuneOptions
 from .controller import frequency_response, high_frequency_gain, law_for
 from .interrupt import check
@@ -73,7 +73,14 @@ class _Figures:
     """The batched figures of a group's lanes at their final gains (frequency domain, the
     exact-delay stability decision, step figures)."""
 
-    def __init__(self, members: list[Member], gains: np.ndarray, stable: np.ndarray, runs):
+    def __init__(
+        self,
+        members: list[Member],
+        gains: np.ndarray,
+        stable: np.ndarray,
+        runs,
+        target: np.ndarray,
+    ):
         from .margins import margins_of_cases
         from .nyquist import nyquist_of_cases
         from .stepinfo import step_info
@@ -97,6 +104,8 @@ class _Figures:
         finals = np.array([_final_value(c, law) for c, law in zip(cases, self.laws, strict=True)])
         counts = np.array([g.n_steps + 1 for g in grids])
         self.step = step_info(t, runs[0].T, finals, count=counts)
+        #: each lane's target on its reporting grid (the batch's, built with it)
+        self.target = target
 
     def margin(self, lane: int):
         from .margins import Margins
@@ -121,7 +130,7 @@ def _member_result(
     count = grid.n_steps + 1
     t = grid.times
     y, u, y_load = (np.asarray(r[:count]) for r in runs)
-    y_target = target_on(case, grid)
+    y_target = figures.target[lane, :count].copy()
     kp, ki = float(gains[0]), float(gains[1])
     kd = float(gains[2]) if case.structure != "PI" else 0.0
     gains = np.array([kp, ki, kd])
@@ -242,7 +251,8 @@ def report_chunk(
         runs = _group_runs(group, gains)
         stable = stability_margin(group.loops, gains[:, None, :])[:, 0] < 0.0
         pd_gains = np.where(_is_pi(group)[:, None] * np.array([False, False, True]), 0.0, gains)
-        figures = _Figures(group.members, pd_gains, stable, runs)
+        target = np.asarray(group.report.arrays.target)
+        figures = _Figures(group.members, pd_gains, stable, runs, target)
         poles = lanes_poles(group.loops, gains)
         for lane, (problem, member) in enumerate(group.slots):
             if problem >= len(chunk.items) or (problem, member) in member_results:
