@@ -31,27 +31,14 @@ def main() -> None:
     parser.add_argument("--set", default="a", choices=["a", "b"])
     parser.add_argument("--widths", type=int, nargs="+", default=[1, 3, 4, 8, 12, 16, 32, 48, 288])
     args = parser.parse_args()
-    import throughput
-    from step_timing import _first_lanes
+    from step_timing import _first_lanes, record_evaluations
 
     import sostiae_jax as sj
     import sostiae_jax.gauss_newton as gauss_newton
-    import sostiae_jax.search as search
     from sostiae_jax.objective import objective
 
-    recorded: dict = {}
     original = gauss_newton.linearise_step
-
-    def recording(*call_args, **kwargs):
-        arrays, theta, spec = call_args[:3]
-        key = (spec.kind, spec.n_steps, tuple(theta.shape), bool(kwargs.get("newton", False)))
-        recorded.setdefault(key, (call_args, kwargs))
-        return original(*call_args, **kwargs)
-
-    search.linearise_step = recording
-    search.REFINE_TILE = search.POLISH_TILE = search.WHOLE_LANES = 10**9  # whole chunks
-    sj.tune_cases(throughput._cases(throughput.SETS[args.set][1]()))
-    search.linearise_step = original
+    recorded = record_evaluations(args.set, whole=True)
     print(
         f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M %Z')}; "
         f"package at {os.path.dirname(sj.__file__)}, set ({args.set})\n"

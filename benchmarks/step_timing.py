@@ -46,26 +46,11 @@ def main() -> None:
     if args.screen:
         screen(args)
         return
-    import throughput
-
     import sostiae_jax as sj
     import sostiae_jax.gauss_newton as gauss_newton
-    import sostiae_jax.search as search
 
-    recorded: dict = {}
     original = gauss_newton.linearise_step
-
-    def recording(*call_args, **kwargs):
-        arrays, theta, spec = call_args[:3]
-        key = (spec.kind, spec.n_steps, tuple(theta.shape), bool(kwargs.get("newton", False)))
-        recorded.setdefault(key, (call_args, kwargs))
-        return original(*call_args, **kwargs)
-
-    search.linearise_step = recording
-    if args.lanes:  # the whole chunk's evaluations, to slice
-        search.REFINE_TILE = search.POLISH_TILE = 10**9
-    sj.tune_cases(throughput._cases(throughput.SETS[args.set][1]()))
-    search.linearise_step = original
+    recorded = record_evaluations(args.set, whole=bool(args.lanes))  # whole chunks, to slice
     print(
         f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M %Z')}; "
         f"package at {os.path.dirname(sj.__file__)}\n"
@@ -86,6 +71,37 @@ def main() -> None:
                 f"{1e3 * min(times):.1f} / {1e3 * np.median(times):.1f} | "
                 f"{1e6 * min(times) / (shape[0] * lanes):.1f} |"
             )
+
+
+def record_evaluations(set_name: str, whole: bool = False) -> dict:
+    """``{(kind, grid steps, theta shape, newton): (args, kwargs)}``: one call of each distinct
+    shape of ``gauss_newton.linearise_step`` in a ``tune_cases`` call on set ``set_name`` of
+    ``throughput.py`` (``whole``: each chunk evaluated whole, not in tiles)."""
+    import throughput
+
+    import sostiae_jax as sj
+    import sostiae_jax.gauss_newton as gauss_newton
+    import sostiae_jax.search as search
+
+    recorded: dict = {}
+    original = gauss_newton.linearise_step
+
+    def recording(*call_args, **kwargs):
+        arrays, theta, spec = call_args[:3]
+        key = (spec.kind, spec.n_steps, tuple(theta.shape), bool(kwargs.get("newton", False)))
+        recorded.setdefault(key, (call_args, kwargs))
+        return original(*call_args, **kwargs)
+
+    tiles = search.REFINE_TILE, search.POLISH_TILE, search.WHOLE_LANES
+    search.linearise_step = recording
+    if whole:
+        search.REFINE_TILE = search.POLISH_TILE = search.WHOLE_LANES = 10**9
+    try:
+        sj.tune_cases(throughput._cases(throughput.SETS[set_name][1]()))
+    finally:
+        search.linearise_step = original
+        search.REFINE_TILE, search.POLISH_TILE, search.WHOLE_LANES = tiles
+    return recorded
 
 
 def _timed(call, calls: int) -> list[float]:
