@@ -267,7 +267,7 @@ def _batch_size(count: int) -> int:
 #: cube): the paper's plants (orders 1-3) padded to 4 took the 264-case grid's second call
 #: 1.72 / 1.77 s against 1.54 / 1.57 s unpadded (min / median of 5, set (b) 1.19 / 1.23 against
 #: 1.06 / 1.12 s; ``benchmarks/search_knobs.py '{"batching.EXACT_ORDER": 0}' '{}'``,
-#: 2026-12-15), no objective moved by 1e-6; at most four more shapes to compile.
+#: 2026-12-15), no objective moved by 1e-6; three more shapes to compile (orders 1-3).
 EXACT_ORDER = 4
 
 

@@ -74,7 +74,8 @@ def expm_lanes(x: jax.Array, max_squarings: int = 60) -> tuple[jax.Array, jax.Ar
     """
     m = x.shape[0]
     # materialise the input: XLA would otherwise fuse its construction (the closed loop's
-    # matrix from the plant and the gains) into every product and rebuild it per entry
+    # matrix from the plant and the gains) into every product and rebuild it per entry (set
+    # (a)'s refinement evaluation 5.7-5.8 -> 5.2-5.3 ms, `benchmarks/step_timing.py`)
     x = jax.lax.optimization_barrier(x)
     norm = jnp.max(jnp.sum(jnp.abs(x), axis=0), axis=0)
     needed = squarings_needed(norm)
