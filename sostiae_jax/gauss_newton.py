@@ -483,14 +483,16 @@ def projected_gauss_newton(
     ``f`` falls (so ``f`` never rises) and then brings the next step with it; otherwise ``alpha``
     is quartered. ``alpha`` doubles (up to 1) after a success. A problem has converged after
     ``patience`` tries in a row that gained less than ``tolerance`` relative and is then frozen
-    (so that its result does not depend on the rest of its batch); the loop ends when every
-    problem has converged, or after ``iterations`` evaluations. Returns ``(theta, f,
-    evaluations)``.
+    (so that its result does not depend on the rest of its batch); a problem whose step is
+    zero is frozen at once, with the same result: every try would evaluate its current point
+    again (the polish of the 264-case grid spent 2027 lane-evaluations with those tries and
+    1645 without, ``benchmarks/search_knobs.py``). The loop ends when every problem has
+    converged, or after ``iterations`` evaluations. Returns ``(theta, f, evaluations)``.
     """
     theta = np.clip(np.asarray(theta0, dtype=np.float64), lower, upper)
     f, step = evaluate(theta, np.ones(theta.shape[0], dtype=bool))
     alpha = np.ones(theta.shape[0])
-    stalls = np.where(np.isfinite(f), 0, patience)
+    stalls = np.where(np.isfinite(f) & np.any(step != 0.0, axis=1), 0, patience)
     done = 0
     for iteration in range(1, iterations + 1):
         if np.all(stalls >= patience):
@@ -505,4 +507,5 @@ def projected_gauss_newton(
         f = np.where(accept, f_t, f)
         step = np.where(accept[:, None], step_t, step)
         alpha = np.where(accept, np.minimum(1.0, 2.0 * alpha), alpha * 0.25)
+        stalls = np.where(np.any(step != 0.0, axis=1), stalls, patience)
     return theta, f, done

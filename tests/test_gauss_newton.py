@@ -172,6 +172,29 @@ def test_projected_gauss_newton_never_rises_and_respects_bounds():
     assert evaluations < 60  # converged problems stop the loop
 
 
+def test_a_problem_whose_step_is_zero_is_frozen_without_trying_it():
+    """Problem 0's step is zero at its start (its model sees no descent): every try would
+    evaluate its current point again, so it is not evaluated again; problem 1 goes on."""
+    a = np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.5]])
+    actives = []
+
+    def evaluate(theta, active):
+        actives.append(active.copy())
+        f = np.abs(theta - a).sum(axis=1) + np.array([1.0, 0.0])
+        step = 1.5 * (a - theta)  # problem 1: overshooting steps, each try halves its error
+        step[0] = 0.0
+        return f, step
+
+    start = np.full((2, 3), 0.25)
+    box = (np.zeros((2, 3)), np.ones((2, 3)))
+    theta, f, evaluations = projected_gauss_newton(evaluate, start, *box, 30)
+    assert all(not active[0] for active in actives[1:])
+    np.testing.assert_array_equal(theta[0], start[0])
+    assert f[0] == pytest.approx(1.75)
+    np.testing.assert_allclose(theta[1], a[1], atol=1e-6)
+    assert evaluations > 5  # problem 1 kept the loop going
+
+
 def _device(lin, weights, quadratic, theta, lower, upper, inner=4):
     """``_device_step`` on host arrays, every pair of consecutive rows one segment."""
     import jax.numpy as jnp
