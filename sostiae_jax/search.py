@@ -138,8 +138,8 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
 #: lanes and 272 us at 288, a refinement evaluation 25-28 us per lane at 192-864 lanes
 #: (``benchmarks/step_timing.py --lanes``, 2026-12-15). Chunks at most one tile long, or at
 #: most WHOLE_LANES lanes, run whole, as one program of their own size: a batch of 64 lanes
-#: (the largest power-of-two batch) would take two polish tiles of 48, 2 x 8.5 ms per
-#: evaluation against 11.8 ms whole (the same timings).
+#: (the largest small batch, see batching.SMALL_STEP) would take two polish tiles of 48,
+#: 2 x 8.5 ms per evaluation against 11.8 ms whole (the same timings).
 REFINE_TILE = 288
 POLISH_TILE = 48
 WHOLE_LANES = 64
