@@ -47,7 +47,8 @@ def check() -> None:
 @contextmanager
 def deferred_sigint() -> Iterator[None]:
     """Within the block (the outermost one, on the main thread), SIGINT calls :func:`request`;
-    a second SIGINT raises ``KeyboardInterrupt`` at once. The flag is cleared on entry."""
+    a second SIGINT raises ``KeyboardInterrupt`` at once. The flag is cleared on entry and on
+    exit, so a stop asked of one run never reaches a later call."""
     outermost = _DEPTH[0] == 0
     _DEPTH[0] += 1
     installed = False
@@ -69,5 +70,7 @@ def deferred_sigint() -> Iterator[None]:
         yield
     finally:
         _DEPTH[0] -= 1
+        if outermost:
+            _EVENT.clear()
         if installed:
             signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)

@@ -56,5 +56,6 @@ def test_a_run_stops_after_the_chunk_that_asked():
         sj.tune_cases(cases, sj.TuneOptions(starts=4, chunk_size=1), on_chunk=on_chunk)
     assert isinstance(info.value, interrupt.Interrupted)
     assert len(seen) == 1  # the finished chunk was handed over, nothing after it ran
+    assert not interrupt.requested()  # the stop ended with the run it stopped
     # the next run starts with the flag cleared
     assert len(sj.tune_cases(cases[:1], sj.TuneOptions(starts=4, chunk_size=1))) == 1
