@@ -111,6 +111,7 @@ class _Program:
         self._static_positions = frozenset(names.index(n) for n in self._static if n in names)
         self._name = f"{function.__module__}.{function.__qualname__}"
         self._loaded: dict[Any, Any] = {}
+        self._first_calls: dict[Any, threading.Lock] = {}  # per key
         _PROGRAMS.add(self)
         update_wrapper(self, function)
 
@@ -121,7 +122,7 @@ class _Program:
         if traced:
             return self.nested(*args, **kwargs)
         store = program_store()
-        if store is None:
+        if store is None:  # (jax.jit compiles a program once for threads that call it at once)
             return self.top(*args, **kwargs)
         try:
             key, dynamic = self._key(args, kwargs)
@@ -129,10 +130,15 @@ class _Program:
             return self.top(*args, **kwargs)
         compiled = self._loaded.get(key)
         if compiled is None:
-            compiled, output = self._load_or_compile(store, key, args, kwargs, dynamic)
-            self._loaded[key] = compiled
-            if output is not None:
-                return output
+            # one thread compiles (or loads) a program; others calling it meanwhile wait for
+            # it instead of compiling and storing it again (the runner tunes chunks on threads)
+            with self._first_calls.setdefault(key, threading.Lock()):
+                compiled = self._loaded.get(key)
+                if compiled is None:
+                    compiled, output = self._load_or_compile(store, key, args, kwargs, dynamic)
+                    self._loaded[key] = compiled
+                    if output is not None:
+                        return output
         return compiled(*dynamic[0], **dynamic[1])
 
     def _key(self, args: tuple, kwargs: dict) -> tuple[Any, tuple[tuple, dict]]:
@@ -273,6 +279,7 @@ def clear_programs() -> None:
 
     for program in list(_PROGRAMS):
         program._loaded.clear()
+        program._first_calls.clear()
     jax.clear_caches()
 
 

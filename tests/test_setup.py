@@ -314,3 +314,54 @@ def test_a_program_follows_jaxs_tracing_configuration(store):
     with jax.numpy_rank_promotion("raise"), pytest.raises(ValueError, match="rank"):
         program(x, y)
     assert len(_stored(store)) == 1
+
+
+def test_threads_calling_a_new_program_at_once_compile_and_store_it_once(store, monkeypatch):
+    """The runner tunes chunks on threads: two threads meeting a program first at the same
+    time compile (and store) it once, the second waits for it; a call of another signature
+    does not wait. (Without the store, jax.jit itself compiles once.)"""
+    import threading
+
+    import jax.numpy as jnp
+
+    compiled = []
+    entered = threading.Event()
+    release = threading.Event()
+    real = _setup._compile
+
+    def counting(lowered, options):
+        shape = lowered.args_info[0][0].shape
+        compiled.append(shape)
+        if shape == (3,):  # the first compile holds until the other threads have called
+            entered.set()
+            assert release.wait(30)
+        return real(lowered, options)
+
+    monkeypatch.setattr(_setup, "_compile", counting)
+
+    @_setup.jit
+    def program(x):
+        return jnp.cumsum(x) * 2.0
+
+    results: dict[str, np.ndarray] = {}
+
+    def call(name, x):
+        results[name] = np.asarray(program(x))
+
+    first = threading.Thread(target=call, args=("first", np.arange(3.0)))
+    first.start()
+    assert entered.wait(30)
+    same = threading.Thread(target=call, args=("same", np.arange(3.0) + 1.0))
+    same.start()
+    other = threading.Thread(target=call, args=("other", np.arange(4.0)))
+    other.start()
+    other.join(30)  # another signature compiles while the first is still held
+    assert not other.is_alive() and compiled == [(3,), (4,)]
+    release.set()
+    first.join(30)
+    same.join(30)
+    assert compiled == [(3,), (4,)]  # the waiting thread did not compile it again
+    assert len(_stored(store)) == 2
+    np.testing.assert_array_equal(results["first"], [0.0, 2.0, 6.0])
+    np.testing.assert_array_equal(results["same"], [2.0, 6.0, 12.0])
+    np.testing.assert_array_equal(results["other"], [0.0, 2.0, 6.0, 12.0])
