@@ -36,6 +36,7 @@ def tune_cases(
     workers: int = 1,
     worker_env: Sequence[dict[str, str]] | None = None,
     executor: Executor | None = None,
+    threads: int | None = None,
 ) -> BatchResult:
     """Tune validated :class:`~sostiae_jax.case.Case` objects in as few compiled calls as
     possible; results in the order of ``cases``.
@@ -44,8 +45,9 @@ def tune_cases(
     ``cases``) it finished. ``workers > 1`` tunes chunks in that many spawned processes (one
     environment each with ``worker_env``, e.g. ``[{"CUDA_VISIBLE_DEVICES": str(i)} for i in
     range(4)]``); ``executor`` submits them to any ``concurrent.futures.Executor`` you own (for
-    example ``distributed.Client(...).get_executor()``), which is never shut down here. See
-    :mod:`sostiae_jax.runner`.
+    example ``distributed.Client(...).get_executor()``), which is never shut down here. In this
+    process chunks run on ``threads`` threads (default :data:`sostiae_jax.runner.THREADS`, at
+    most the machine's cores; the results do not depend on it). See :mod:`sostiae_jax.runner`.
     """
     if options is not None and not isinstance(options, TuneOptions):
         raise ValueError(f"options: pass a TuneOptions, got {type(options).__name__}")
@@ -62,6 +64,7 @@ def tune_cases(
         workers=workers,
         worker_env=worker_env,
         executor=executor,
+        threads=threads,
     )
     return BatchResult(results)
 
@@ -159,6 +162,7 @@ def tune_batch(
     progress: bool = False,
     workers: int = 1,
     executor: Executor | None = None,
+    threads: int | None = None,
     objective: Callable[..., Any] | None = None,
     **kwargs: Any,
 ) -> BatchResult:
@@ -168,7 +172,7 @@ def tune_batch(
     full design grid); the cases are all plants x all specs, plant-major: case
     ``i * n_specs + j`` is plant ``i`` with spec ``j``. ``structure``, ``tf``, ``delays`` and
     ``names`` take one value or one per plant; every other case option of :func:`tune` one
-    value for all. ``workers``, ``executor``: see :func:`tune_cases`.
+    value for all. ``workers``, ``executor``, ``threads``: see :func:`tune_cases`.
 
     >>> batch = tune_batch([([1], [1, 1]), ([1], [1, 2, 1])], ts=2.5, po=[1.0, 5.0])
     >>> len(batch), batch.kp.shape, [r.po for r in batch]
@@ -200,7 +204,9 @@ def tune_batch(
         for p, s, f, d, n in zip(plant_list, structures, tfs, delay_list, name_list, strict=True)
         for t, o in specs
     ]
-    return tune_cases(cases, options, progress=progress, workers=workers, executor=executor)
+    return tune_cases(
+        cases, options, progress=progress, workers=workers, executor=executor, threads=threads
+    )
 
 
 def evaluate(

@@ -6,8 +6,8 @@ error a single line ``sostiae-jax: error: ...`` on stderr, never a traceback; ex
 chunk is kept). The same flags mean the same thing on every command: the search flags
 (``--starts``, ``--iterations``, ``--seed``, ...), the case flags (``--criterion``,
 ``--sample-time``, ...; for ``tune-batch`` defaults for rows that leave the column empty),
-``--workers``/``--scheduler`` and ``--progress``/``--no-progress`` (default: a bar when stderr
-is a terminal).
+``--workers``/``--scheduler``/``--threads`` and ``--progress``/``--no-progress`` (default: a
+bar when stderr is a terminal).
 """
 
 from __future__ import annotations
@@ -84,6 +84,14 @@ def _add_running(parser: argparse.ArgumentParser, parallel: bool = True) -> None
             help="tune chunks on the workers of a Dask cluster: its scheduler's address "
             '(tcp://host:8786) or scheduler JSON file; needs pip install "sostiae-jax[dask]"; '
             "not with --workers",
+        )
+        group.add_argument(
+            "--threads",
+            type=int,
+            default=None,
+            metavar="N",
+            help="tune N chunks at once in this process (default 2, at most the cores; the "
+            "results do not depend on it); not with --workers or --scheduler",
         )
     bar = group.add_mutually_exclusive_group()
     bar.add_argument(
@@ -240,21 +248,31 @@ def _search_options(args: argparse.Namespace):
 
 
 def _check_running(args: argparse.Namespace) -> None:
-    """Refuse bad --workers / --scheduler before any work is done."""
+    """Refuse bad --workers / --scheduler / --threads before any work is done."""
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers {args.workers}: give a positive number of processes")
     if args.scheduler is not None and args.workers is not None:
         raise ValueError("--scheduler, --workers: give one (the scheduler's cluster has workers)")
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads {args.threads}: give a positive number of threads")
+    elsewhere = "--scheduler" if args.scheduler is not None else "--workers"
+    if args.threads not in (None, 1) and (
+        args.scheduler is not None or args.workers not in (None, 1)
+    ):
+        raise ValueError(
+            f"--threads, {elsewhere}: --threads runs chunks in this process; leave it out with "
+            f"{elsewhere}"
+        )
 
 
 def _executor(args: argparse.Namespace):
-    """``(workers, executor, close)`` from --workers / --scheduler: a local pool of N processes,
-    or an executor on the Dask cluster of the scheduler (:mod:`sostiae_jax.cluster`), with the
-    client's ``close``."""
+    """``(running, close)`` from --workers / --scheduler / --threads: the runner's arguments
+    (threads in this process, a local pool of N processes, or an executor on the Dask cluster
+    of the scheduler, :mod:`sostiae_jax.cluster`) and the client's ``close``."""
     _check_running(args)
     workers = 1 if args.workers is None else args.workers
     if args.scheduler is None:
-        return workers, None, None
+        return {"workers": workers, "threads": args.threads}, None
     from .cluster import connect
 
     client = connect(args.scheduler, name="--scheduler")
@@ -265,7 +283,7 @@ def _executor(args: argparse.Namespace):
                 "wait until workers join",
                 file=sys.stderr,
             )
-        return 1, client.get_executor(pure=False), client.close
+        return {"executor": client.get_executor(pure=False)}, client.close
     except BaseException:
         client.close()
         raise
@@ -455,15 +473,14 @@ def _command_tune_batch(args: argparse.Namespace) -> int:
             _test_hold(len(store.rows))
 
     if todo:
-        workers, executor, close = _executor(args)
+        running, close = _executor(args)
         try:
             tune_cases(
                 [cases[i] for i in todo],
                 options,
                 progress=_progress(args),
                 on_chunk=finished,
-                workers=workers,
-                executor=executor,
+                **running,
             )
         except KeyboardInterrupt:
             if store is None:  # to stdout: the finished rows are all there is to keep
@@ -511,15 +528,14 @@ def _command_sweep(args: argparse.Namespace) -> int:
         store.add(rows)
         _test_hold(len(store.rows))
 
-    workers, executor, close = _executor(args)
+    running, close = _executor(args)
     try:
         tune_problems(
             [sweep.problems[i] for i in todo],
             sweep.options,
             progress=_progress(args),
             on_chunk=finished,
-            workers=workers,
-            executor=executor,
+            **running,
         )
     finally:
         if close is not None:

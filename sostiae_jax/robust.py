@@ -190,6 +190,7 @@ def tune_robust_batch(
     on_chunk: OnChunk | None = None,
     workers: int = 1,
     executor: Executor | None = None,
+    threads: int | None = None,
     objective: Callable[..., Any] | None = None,
     **kwargs: Any,
 ) -> RobustBatch:
@@ -232,6 +233,7 @@ def tune_robust_batch(
         on_chunk=on_chunk,
         workers=workers,
         executor=executor,
+        threads=threads,
     )
     return RobustBatch(results)
 
@@ -259,7 +261,7 @@ def tune_robust(
       ts, po: the spec; arrays broadcast against each other for a design grid (then a
         :class:`RobustBatch` of one design per spec is returned).
       structure, **kwargs: as :func:`sostiae_jax.tune` (case options for every member, search
-        options, ``workers``, ``executor``, ``progress``).
+        options, ``workers``, ``executor``, ``threads``, ``progress``).
 
     Returns:
       A :class:`~sostiae_jax.result.RobustResult` (``kp, ki, kd, tf, objective, stable,

@@ -2,11 +2,11 @@
 streaming results, progress.
 
 :func:`tune_problems` prepares every problem, cuts chunks (:func:`sostiae_jax.batching.plan_chunks`)
-and runs them: one after another in this process, or submitted to a
-``concurrent.futures.Executor``: ``workers=N`` creates a local pool of spawned processes (the
-zero-setup default); ``executor=`` takes any executor the caller owns, such as a Dask
+and runs them: in this process, :data:`THREADS` at a time on threads of its own (the default),
+or submitted to a ``concurrent.futures.Executor``: ``workers=N`` creates a local pool of spawned
+processes; ``executor=`` takes any executor the caller owns, such as a Dask
 ``distributed.Client(...).get_executor(pure=False)`` (see :mod:`sostiae_jax.cluster`), an
-``mpi4py`` ``MPIPoolExecutor`` or a ``ProcessPoolExecutor``. Both go through the same loop
+``mpi4py`` ``MPIPoolExecutor`` or a ``ProcessPoolExecutor``. All three go through the same loop
 (:func:`_stream`). Results stream back as chunks finish: each finished chunk is handed to
 ``on_chunk(indices, results)`` exactly once (so a caller can write its rows atomically as they
 come) and the progress bar moves; the return value is in input order. The package never shuts
@@ -18,10 +18,16 @@ pool and resubmits the chunks that had not finished, at most :data:`RESTARTS` ti
 restart is logged as a warning by the ``sostiae_jax.runner`` logger). Dask reruns the chunk of
 a dead worker itself. An executor the caller owns is never restarted: its errors propagate.
 
+Threads. A chunk is a loop of short jitted calls with NumPy work between them, and a small
+chunk's calls (a few dozen lanes, thousands of time steps) keep one core busy, not two; so this
+process runs :data:`THREADS` chunks at once (JAX releases the GIL while a program runs, and the
+compiled programs are shared). The chunks are cut as for one thread and each is the same
+computation, so the results do not depend on ``threads`` (bit-identical; ``tests/test_runner.py``).
+
 Ctrl-C (:mod:`sostiae_jax.interrupt`) stops the run after the current jitted call: the pending
-chunks are cancelled, the package's own worker processes are stopped, and
-:class:`~sostiae_jax.interrupt.Interrupted` (a ``KeyboardInterrupt``) propagates; every chunk
-finished before it has been handed over.
+chunks are cancelled, running threads stop at their next jitted call, the package's own worker
+processes are stopped, and :class:`~sostiae_jax.interrupt.Interrupted` (a ``KeyboardInterrupt``)
+propagates; every chunk finished before it has been handed over.
 """
 
 from __future__ import annotations
@@ -30,8 +36,16 @@ import logging
 import multiprocessing
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
+from concurrent.futures import (
+    FIRST_COMPLETED,
+    Executor,
+    Future,
+    ProcessPoolExecutor,
+    ThreadPoolExecutor,
+    wait,
+)
 from concurrent.futures.process import BrokenProcessPool
+from functools import partial
 from typing import Any
 
 from ._setup import relieve_map_pressure
@@ -41,7 +55,7 @@ from .interrupt import check, deferred_sigint
 from .report import report_chunk
 from .search import search_chunk
 
-__all__ = ["tune_problems", "run_chunk", "OnChunk", "RESTARTS"]
+__all__ = ["tune_problems", "run_chunk", "OnChunk", "RESTARTS", "THREADS"]
 
 _log = logging.getLogger(__name__)
 
@@ -54,6 +68,13 @@ def run_chunk(items: Sequence[Prepared], options: TuneOptions) -> list[Any]:
     chunk = make_chunk(list(items), options.chunk_size)
     outcome = search_chunk(chunk, options)
     return report_chunk(chunk, outcome, options)
+
+
+#: Chunks run at once in this process by default (at most the machine's cores): set (b) of
+#: ``benchmarks/throughput.py`` (38 cases in 3 chunks) in one process, its first call (compiles
+#: included) 18.1 / 18.8 -> 13.9 / 14.4 s and its second 0.92-1.12 -> 0.69-0.76 s, the results
+#: bit-identical (2026-12-15, 2 cores; ``benchmarks/README.md``).
+THREADS = 2
 
 
 def _run_problems(problems: Sequence[Problem], options: TuneOptions) -> list[Any]:
@@ -117,8 +138,12 @@ def tune_problems(
     workers: int = 1,
     worker_env: Sequence[dict[str, str]] | None = None,
     executor: Executor | None = None,
+    threads: int | None = None,
 ) -> list[Any]:
     """Tune ``problems`` in chunks; results in input order (see the module docstring).
+
+    ``threads``: chunks run at once in this process (default :data:`THREADS`, at most the
+    machine's cores; ``1`` runs them one after another); the results are the same for any.
 
     ``workers > 1`` runs chunks in that many spawned processes (each compiles its own programs,
     so this pays off on long runs and on machines with more cores than one XLA computation
@@ -148,6 +173,7 @@ def tune_problems(
                 "workers (e.g. LocalCluster(env=...) or the nanny's environ config; see "
                 "sostiae_jax.cluster); worker_env is for workers=N"
             )
+    threads = _threads(threads, workers, executor)
     if worker_env is not None and len(worker_env) != workers:
         raise ValueError(
             f"worker_env: give one mapping per worker ({workers}), got {len(worker_env)}"
@@ -173,17 +199,49 @@ def tune_problems(
     try:
         with deferred_sigint():
             if executor is not None:
-                _stream(executor, chunks, problems, options, finished)
-            elif workers == 1:
+                _stream(executor, chunks, _remote(problems, options), finished)
+            elif workers == 1 and (threads == 1 or len(chunks) == 1):
                 for indices in chunks:
                     check()
                     finished(indices, run_chunk([prepared[i] for i in indices], options))
+            elif workers == 1:
+                with ThreadPoolExecutor(threads, thread_name_prefix="sostiae-jax") as pool:
+                    _stream(pool, chunks, _local(prepared, options), finished)
             else:
                 _run_local(workers, worker_env, chunks, problems, options, finished)
     finally:
         if bar is not None:
             bar.close()
     return results
+
+
+def _threads(threads: int | None, workers: int, executor: Executor | None) -> int:
+    """The number of threads to run chunks on in this process (checked)."""
+    elsewhere = workers != 1 or executor is not None
+    if threads is None:
+        return 1 if elsewhere else max(1, min(THREADS, os.cpu_count() or 1))
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads={threads!r}: must be a positive integer")
+    if threads > 1 and elsewhere:
+        raise ValueError(
+            "threads, workers/executor: threads run chunks in this process; with workers or an "
+            "executor leave threads out (or give 1)"
+        )
+    return threads
+
+
+#: A chunk's indices -> the call that tunes it (what is submitted).
+Task = Callable[[list[int]], Callable[[], list[Any]]]
+
+
+def _remote(problems: Sequence[Problem], options: TuneOptions) -> Task:
+    """A chunk's task for another process: its problems, prepared there."""
+    return lambda indices: partial(_run_problems, [problems[i] for i in indices], options)
+
+
+def _local(prepared: Sequence[Prepared], options: TuneOptions) -> Task:
+    """A chunk's task for a thread of this process: its problems as prepared here."""
+    return lambda indices: partial(run_chunk, [prepared[i] for i in indices], options)
 
 
 #: How many times the package's own pool (``workers=N``) is started again after a worker
@@ -198,7 +256,7 @@ def _run_local(workers, worker_env, chunks, problems, options, finished) -> None
     for attempt in range(RESTARTS + 1):
         pool = _local_pool(workers, worker_env)
         try:
-            todo = _stream(pool, todo, problems, options, finished, recover=True)
+            todo = _stream(pool, todo, _remote(problems, options), finished, recover=True)
         except BaseException:
             _stop(pool)
             raise
@@ -230,8 +288,9 @@ def _stop(pool: Executor) -> None:
             process.terminate()
 
 
-def _stream(pool: Executor, chunks, problems, options, finished, *, recover: bool = False):
-    """Submit every chunk, hand results over as they finish, cancel the rest on an error.
+def _stream(pool: Executor, chunks, task: Task, finished, *, recover: bool = False):
+    """Submit every chunk (``pool.submit(task(indices))``), hand results over as they finish,
+    cancel the rest on an error or a stop (what finished before it is handed over first).
 
     With ``recover`` (the package's own pool), a broken pool is not an error: the chunks that
     finished are handed over and the ones that did not are returned, in order, to be run again.
@@ -242,7 +301,7 @@ def _stream(pool: Executor, chunks, problems, options, finished, *, recover: boo
     try:
         for number, indices in enumerate(chunks):
             try:
-                future = pool.submit(_run_problems, [problems[i] for i in indices], options)
+                future = pool.submit(task(indices))
             except BrokenProcessPool:
                 if not recover:
                     raise
@@ -259,11 +318,12 @@ def _stream(pool: Executor, chunks, problems, options, finished, *, recover: boo
             return _salvage(pending, finished) + unsent
         while pending:
             done, _ = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
-            check()
-            for future in done:
-                if recover and isinstance(future.exception(), BrokenProcessPool):
-                    return _salvage(pending, finished)
+            if recover and any(isinstance(f.exception(), BrokenProcessPool) for f in done):
+                return _salvage(pending, finished)
+            # the chunks that finished are handed over before any error or stop is raised
+            for future in sorted(done, key=lambda f: f.exception() is not None):
                 finished(pending.pop(future), future.result())
+            check()
     except BaseException:
         for future in pending:
             future.cancel()

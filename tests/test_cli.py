@@ -116,6 +116,9 @@ def test_bad_input_exits_2_with_one_line(argv, fragment, capsys):
     [
         (["--scheduler", "tcp://localhost:8786", "--workers", "2"], "--scheduler, --workers"),
         (["--workers", "0"], "--workers 0"),
+        (["--threads", "0"], "--threads 0: give a positive number of threads"),
+        (["--threads", "2", "--workers", "2"], "--threads, --workers: --threads runs chunks in"),
+        (["--threads", "2", "--scheduler", "tcp://localhost:8786"], "--threads, --scheduler"),
     ],
 )
 def test_workers_and_scheduler_are_checked_first(command, flags, fragment, tmp_path, capsys):
@@ -123,6 +126,13 @@ def test_workers_and_scheduler_are_checked_first(command, flags, fragment, tmp_p
     assert main([command, str(tmp_path / "missing"), "-o", str(output), *flags]) == 2
     assert fragment in _one_error_line(capsys)  # before the missing input is even read
     assert not output.exists()
+
+
+def test_the_help_states_the_runners_default_threads(capsys):
+    from sostiae_jax.runner import THREADS
+
+    assert main(["tune-batch", "--help"]) == 0
+    assert f"(default {THREADS}, at most the cores" in " ".join(capsys.readouterr().out.split())
 
 
 # --- tune -----------------------------------------------------------------------------------

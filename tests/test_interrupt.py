@@ -53,9 +53,33 @@ def test_a_run_stops_after_the_chunk_that_asked():
         interrupt.request()  # as Ctrl-C does
 
     with pytest.raises(KeyboardInterrupt) as info:
-        sj.tune_cases(cases, sj.TuneOptions(starts=4, chunk_size=1), on_chunk=on_chunk)
+        sj.tune_cases(cases, sj.TuneOptions(starts=4, chunk_size=1), on_chunk=on_chunk, threads=1)
     assert isinstance(info.value, interrupt.Interrupted)
     assert len(seen) == 1  # the finished chunk was handed over, nothing after it ran
     assert not interrupt.requested()  # the stop ended with the run it stopped
     # the next run starts with the flag cleared
     assert len(sj.tune_cases(cases[:1], sj.TuneOptions(starts=4, chunk_size=1))) == 1
+
+
+def test_on_threads_a_stop_ends_the_running_chunks_and_keeps_the_finished_ones():
+    """Two chunks run at once: a stop asked when the first is handed over ends the other at
+    its next jitted call (or it is handed over too, if it finished by then); the waiting
+    chunks are cancelled (one that a freed thread had just begun stops at its first jitted
+    call), nothing is handed over after the stop, and no thread of the run is left."""
+    import threading
+
+    cases = [sj.make_case(([1], [1, 2, 1]), ts, 5.0, "PI") for ts in (2.0, 2.5, 3.0, 3.5)]
+    seen = []
+
+    def on_chunk(indices, results):
+        assert len(results) == len(indices) and all(r.stable for r in results)
+        seen.append(indices)
+        interrupt.request()
+
+    with pytest.raises(interrupt.Interrupted):
+        sj.tune_cases(cases, sj.TuneOptions(starts=4, chunk_size=1), on_chunk=on_chunk, threads=2)
+    assert 1 <= len(seen) <= 2  # at most the two that were running
+    assert not [t for t in threading.enumerate() if t.name.startswith("sostiae-jax")]
+    # the stop ends with its run: a later call that checks outside a run is not stopped
+    assert not interrupt.requested()
+    interrupt.check()

@@ -29,7 +29,7 @@ CHUNKS = [[0, 1], [2, 3]]
 
 @pytest.fixture(scope="module")
 def serial():
-    return sj.tune_cases(CASES, OPTIONS)
+    return sj.tune_cases(CASES, OPTIONS, threads=1)
 
 
 def assert_identical(batch, reference):
@@ -45,6 +45,33 @@ def test_a_failing_case_is_a_status_not_an_error(serial):
         "zero_gains",
         "successful",
     ]
+
+
+def test_threads_give_the_results_of_one_thread(serial, monkeypatch):
+    ran = []
+    real = runner.run_chunk
+
+    def recording(items, options):
+        ran.append(threading.current_thread().name)
+        return real(items, options)
+
+    monkeypatch.setattr(runner, "run_chunk", recording)
+    seen = []
+    batch = sj.tune_cases(
+        CASES, OPTIONS, threads=2, on_chunk=lambda indices, results: seen.append(list(indices))
+    )
+    assert sorted(seen) == CHUNKS  # once per chunk
+    assert len(ran) == 2 and all(name.startswith("sostiae-jax") for name in ran)
+    assert_identical(batch, serial)
+    assert not [t for t in threading.enumerate() if t.name.startswith("sostiae-jax")]
+
+
+def test_the_default_is_threads_in_this_process_up_to_the_cores(monkeypatch):
+    assert runner._threads(None, 1, None) == min(runner.THREADS, os.cpu_count() or 1)
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert runner._threads(None, 1, None) == 1
+    assert runner._threads(None, 2, None) == 1  # the workers' processes run one chunk each
+    assert runner._threads(3, 1, None) == 3  # as asked
 
 
 def test_two_workers_give_the_results_of_one_process(serial):
@@ -89,6 +116,10 @@ class _NotAnExecutor:
         ({"executor": object()}, "executor: object is not a concurrent.futures.Executor"),
         ({"executor": _NotAnExecutor()}, r"pass client.get_executor\(pure=False\)"),
         ({"executor": ThreadPoolExecutor(1), "workers": 2}, "workers, executor"),
+        ({"threads": 0}, "threads=0: must be a positive integer"),
+        ({"threads": True}, "threads=True: must be a positive integer"),
+        ({"threads": 2, "workers": 2}, "threads, workers/executor: threads run chunks in this"),
+        ({"threads": 2, "executor": ThreadPoolExecutor(1)}, "threads, workers/executor"),
         (
             {"executor": ThreadPoolExecutor(1), "worker_env": [{"A": "1"}]},
             "worker_env, executor: the environment belongs to whoever starts",
