@@ -206,7 +206,7 @@ def tune_problems(
                     finished(indices, run_chunk([prepared[i] for i in indices], options))
             elif workers == 1:
                 with ThreadPoolExecutor(threads, thread_name_prefix="sostiae-jax") as pool:
-                    _stream(pool, chunks, _local(prepared, options), finished)
+                    _stream(pool, chunks, _local(prepared, options), finished, drain=True)
             else:
                 _run_local(workers, worker_env, chunks, problems, options, finished)
     finally:
@@ -288,13 +288,17 @@ def _stop(pool: Executor) -> None:
             process.terminate()
 
 
-def _stream(pool: Executor, chunks, task: Task, finished, *, recover: bool = False):
+def _stream(
+    pool: Executor, chunks, task: Task, finished, *, recover: bool = False, drain: bool = False
+):
     """Submit every chunk (``pool.submit(task(indices))``), hand results over as they finish,
     cancel the rest on an error or a stop (what finished before it is handed over first).
 
     With ``recover`` (the package's own pool), a broken pool is not an error: the chunks that
     finished are handed over and the ones that did not are returned, in order, to be run again.
-    Otherwise (or when nothing broke) returns ``[]``.
+    Otherwise (or when nothing broke) returns ``[]``. With ``drain`` (the package's threads,
+    which cannot be abandoned), a chunk's error lets the chunks already running finish, and
+    those that succeed are handed over before it is raised (a stop ends them instead).
     """
     pending: dict[Future, list[int]] = {}
     unsent: list[list[int]] = []
@@ -324,9 +328,13 @@ def _stream(pool: Executor, chunks, task: Task, finished, *, recover: bool = Fal
             for future in sorted(done, key=lambda f: f.exception() is not None):
                 finished(pending.pop(future), future.result())
             check()
-    except BaseException:
+    except BaseException as error:
         for future in pending:
             future.cancel()
+        if drain and not isinstance(error, KeyboardInterrupt):
+            for future in wait(pending)[0]:
+                if not future.cancelled() and future.exception() is None:
+                    finished(pending[future], future.result())
         raise
     return []
 

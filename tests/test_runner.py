@@ -66,6 +66,33 @@ def test_threads_give_the_results_of_one_thread(serial, monkeypatch):
     assert not [t for t in threading.enumerate() if t.name.startswith("sostiae-jax")]
 
 
+def test_on_threads_a_failing_chunk_keeps_what_the_other_finishes(serial, monkeypatch):
+    """A chunk that raises: the chunk running beside it finishes and is handed over (with its
+    results), then the error propagates, and no thread of the run is left."""
+    real = runner.run_chunk
+    started = threading.Event()
+
+    def failing(items, options):
+        if items[0].members[0].case.plant.num[-1] < 0:  # the chunk of -1/(s+1)^3
+            assert started.wait(30)  # the other chunk is running
+            raise RuntimeError("a chunk failed")
+        started.set()
+        return real(items, options)
+
+    monkeypatch.setattr(runner, "run_chunk", failing)
+    seen = []
+    with pytest.raises(RuntimeError, match="a chunk failed"):
+        sj.tune_cases(
+            CASES,
+            OPTIONS,
+            threads=2,
+            on_chunk=lambda indices, results: seen.append((list(indices), results)),
+        )
+    assert [indices for indices, _ in seen] == [CHUNKS[0]]
+    assert [r.to_dict() for r in seen[0][1]] == [r.to_dict() for r in list(serial)[:2]]
+    assert not [t for t in threading.enumerate() if t.name.startswith("sostiae-jax")]
+
+
 def test_the_default_is_threads_in_this_process_up_to_the_cores(monkeypatch):
     assert runner._threads(None, 1, None) == min(runner.THREADS, os.cpu_count() or 1)
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
