@@ -8,9 +8,10 @@
 For each checkout: set (a) of throughput.py (264 cases, PID, the default options; ``--cases N``
 repeats it to N cases; ``--set b``: the 38 cases of set (b), built by the checkout under test,
 which older checkouts may lack), the first call in a fresh process (compiles included) and the
-second (warm; ``--once``: no second call), and the sum of the objectives. No persistent compile
-cache, unless ``--cache DIR``: each checkout then keeps its own in ``DIR/<n>`` (n its position
-in the list's distinct checkouts), so a checkout's second run in the list meets a warm cache.
+second (warm; ``--once``: no second call), and the sum of the objectives; ``--chunk-size N``
+passes ``TuneOptions(chunk_size=N)``. No persistent compile cache, unless ``--cache DIR``: each
+checkout then keeps its own in ``DIR/<n>`` (n its position in the list's distinct checkouts),
+so a checkout's second run in the list meets a warm cache.
 Set (a) uses only ``make_case`` and ``tune_cases``, which every version has.
 """
 
@@ -36,10 +37,11 @@ if sys.argv[5] == "b":  # throughput.py's set (b), built by the checkout under t
     import throughput
     cases = throughput._cases(throughput.rows_b())
 count = int(sys.argv[3]) or len(cases); cases = (cases * (count // len(cases) + 1))[:count]
-t0 = time.perf_counter(); r = sj.tune_cases(cases); first = time.perf_counter() - t0
+options = sj.TuneOptions(chunk_size=int(sys.argv[7])) if int(sys.argv[7]) else None
+t0 = time.perf_counter(); r = sj.tune_cases(cases, options); first = time.perf_counter() - t0
 second = float("nan")
 if sys.argv[4] == "twice":
-    t0 = time.perf_counter(); r = sj.tune_cases(cases); second = time.perf_counter() - t0
+    t0 = time.perf_counter(); r = sj.tune_cases(cases, options); second = time.perf_counter() - t0
 print(json.dumps({"checkout": sys.argv[1], "module": sj.__file__, "first_s": first,
                   "second_s": second, "sum_objective": float(sum(x.objective for x in r))}))
 """
@@ -52,6 +54,7 @@ def main() -> None:
     parser.add_argument("--set", default="a", choices=["a", "b"], help="throughput.py's set")
     parser.add_argument("--once", action="store_true", help="only the first call")
     parser.add_argument("--cache", default="", help="a persistent compile cache per checkout")
+    parser.add_argument("--chunk-size", type=int, default=0, help="TuneOptions.chunk_size")
     args = parser.parse_args()
     rows = []
     distinct = list(dict.fromkeys(os.path.abspath(c) for c in args.checkouts))
@@ -70,6 +73,7 @@ def main() -> None:
                 "once" if args.once else "twice",
                 args.set,
                 os.path.dirname(os.path.abspath(__file__)),
+                str(args.chunk_size),
             ],
             capture_output=True,
             text=True,
@@ -83,6 +87,7 @@ def main() -> None:
     print(
         f"\nset ({args.set}), {count} cases"
         + (f", persistent caches in {args.cache}" if args.cache else "")
+        + (f", chunk_size {args.chunk_size}" if args.chunk_size else "")
     )
     print("\n| checkout | first call s | second call s | sum of objectives |\n|---|---|---|---|")
     for row in rows:
