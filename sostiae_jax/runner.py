@@ -71,9 +71,10 @@ def run_chunk(items: Sequence[Prepared], options: TuneOptions) -> list[Any]:
 
 
 #: Chunks run at once in this process by default (at most the machine's cores): set (b) of
-#: ``benchmarks/throughput.py`` (38 cases in 3 chunks) in one process, its first call (compiles
-#: included) 18.1 / 18.8 -> 13.9 / 14.4 s and its second 0.92-1.12 -> 0.69-0.76 s, the results
-#: bit-identical (2026-12-15, 2 cores; ``benchmarks/README.md``).
+#: ``benchmarks/throughput.py`` (38 cases in 3 chunks), one thread against two in fresh
+#: processes (``benchmarks/versions.py --set b``, 2026-12-15, 2 cores): first call (compiles
+#: included) 21.7 / 17.6 -> 14.0 / 14.5 s, second call 1.26 / 1.03 -> 0.68 / 0.70 s; 4096 cases
+#: of set (a) 47.5 -> 36.2 s; the results bit-identical (``benchmarks/README.md``).
 THREADS = 2
 
 
