@@ -16,6 +16,8 @@ side by side.
 lane: what sets the tile sizes. ``--screen 4 8 64`` times instead the objective of the screened
 points of each chunk (``search.objective_values``, recorded in one call) on blocks of the first N
 points, with the time for all of them in such blocks: what sets ``search.OBJECTIVE_LANES``.
+``--concurrent 1 2 4 6`` times N calls of each tile shape at once, dispatched from one thread
+and from ``search.TILE_THREADS`` threads: what sets ``search.TILE_THREADS``.
 """
 
 from __future__ import annotations
@@ -42,9 +44,15 @@ def main() -> None:
     parser.add_argument(
         "--screen", type=int, nargs="*", default=[], help="time the screen in blocks of N points"
     )
+    parser.add_argument(
+        "--concurrent", type=int, nargs="*", default=[], help="time N tile calls at once"
+    )
     args = parser.parse_args()
     if args.screen:
         screen(args)
+        return
+    if args.concurrent:
+        concurrent(args)
         return
     import sostiae_jax as sj
     import sostiae_jax.gauss_newton as gauss_newton
@@ -115,6 +123,47 @@ def _timed(call, calls: int) -> list[float]:
         jax.block_until_ready(call())
         times.append(time.perf_counter() - start)
     return times
+
+
+def concurrent(args) -> None:
+    """``args.concurrent`` calls of each recorded tile shape at once: dispatched from this
+    thread (read after all are sent) and spread over ``search.TILE_THREADS`` threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import jax
+
+    import sostiae_jax.gauss_newton as gauss_newton
+    import sostiae_jax.search as search
+
+    recorded = record_evaluations(args.set)
+    threads = search.TILE_THREADS
+    print(f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M %Z')}\n")
+    print(
+        f"| kernel | grid steps | points x lanes | step | calls | ms one thread | ms {threads} "
+        "threads |\n|---|---|---|---|---|---|---|"
+    )
+    with ThreadPoolExecutor(threads) as pool:
+        for (kind, steps, shape, newton), (call_args, kwargs) in sorted(recorded.items()):
+            call = functools.partial(gauss_newton.linearise_step, *call_args, **kwargs)
+            for count in args.concurrent:
+
+                def sent(count=count, call=call):
+                    jax.block_until_ready([call() for _ in range(count)])
+
+                def spread(count=count, call=call):
+                    waits = [
+                        pool.submit(lambda: jax.block_until_ready(call())) for _ in range(count)
+                    ]
+                    for wait in waits:
+                        wait.result()
+
+                one, many = _timed(sent, args.calls), _timed(spread, args.calls)
+                step = "Newton (polish)" if newton else "IRLS (refine)"
+                print(
+                    f"| {kind} | {steps} | {shape[0]} x {shape[1]} | {step} | {count} | "
+                    f"{1e3 * min(one):.1f} / {1e3 * np.median(one):.1f} | "
+                    f"{1e3 * min(many):.1f} / {1e3 * np.median(many):.1f} |"
+                )
 
 
 def screen(args) -> None:

@@ -26,7 +26,11 @@ Per problem (``P`` of a chunk, each one or more lanes):
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
+from typing import Any
 
 import jax
 import numpy as np
@@ -111,6 +115,10 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     points = theta.shape[0]
     values = []
     check()
+
+    def block(batch, padded: np.ndarray) -> np.ndarray:
+        return np.asarray(objective(batch.arrays, _put(padded), batch.spec))
+
     for group in chunk.groups:
         batch = group.batch(role)
         lane_theta = theta[:, _lane_problems(group)]
@@ -118,11 +126,15 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
         padded = np.concatenate(
             [lane_theta, np.repeat(lane_theta[-1:], calls * per_call - points, axis=0)]
         )
-        outputs = [  # dispatched together, then read
-            objective(batch.arrays, _put(padded[k * per_call : (k + 1) * per_call]), batch.spec)
-            for k in range(calls)
+        blocks = [
+            partial(block, batch, padded[k * per_call : (k + 1) * per_call]) for k in range(calls)
         ]
-        value = np.concatenate([np.asarray(output) for output in outputs])[:points]
+        pool = _tile_pool(calls > 1)  # the blocks on threads of their own, as tiles
+        try:
+            value = np.concatenate(run_calls(blocks, pool))[:points]
+        finally:
+            if pool is not None:
+                pool.shutdown()
         values.append(value.reshape(-1))
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
 
@@ -147,6 +159,29 @@ WHOLE_LANES = 64
 #: set (a)'s refinement 24427 -> 22195 lane-evaluations, its polish 1645 -> 1549, every result
 #: bit-identical (``benchmarks/search_knobs.py '{"search.FREEZE_PADDING": false}' '{}'``).
 FREEZE_PADDING = True
+
+
+#: The tiles of one Gauss-Newton evaluation (and the blocks of points of one objective
+#: evaluation) run on this many threads at once: XLA's CPU client runs the calls that one thread
+#: dispatches one after another, so tiles sent together from one thread took as long as one
+#: after another (``benchmarks/step_timing.py --concurrent 1 2 3 4 6``, 2026-12-16 00:3x UTC, a
+#: slow period of the VM: refinement tiles of 288 lanes 8.3 / 18.5 / 27.0 / 35.2 / 56.1 ms from
+#: one thread, 8.5 / 12.5 / 19.5 / 27.0 / 36.9 ms from two; polish tiles of 48 lanes 12.2 /
+#: 29.1 / 35.4 / 47.6 / 68.5 ms against 11.9 / 23.2 / 27.8 / 37.1 / 60.9 ms). Each tile is the
+#: same computation on any thread, so the results are bit-identical.
+TILE_THREADS = 2
+
+
+def run_calls(calls: Sequence[Callable[[], Any]], pool: ThreadPoolExecutor | None) -> list[Any]:
+    """The results of ``calls`` (each a jitted call read back to host arrays), in order: on
+    ``pool``'s threads when there are several and a pool, else one after another."""
+    if pool is None or len(calls) < 2:
+        return [call() for call in calls]
+    return list(pool.map(lambda call: call(), calls))
+
+
+def _tile_pool(tiled: bool) -> ThreadPoolExecutor | None:
+    return ThreadPoolExecutor(TILE_THREADS) if tiled and TILE_THREADS > 1 else None
 
 
 def pack_tiles(live: np.ndarray, size: int) -> np.ndarray:
@@ -247,8 +282,9 @@ def refine(
                 _Tile(batch, lanes, chunk.size, lower, upper) for lanes in pack_tiles(live, size)
             ]
             touched = list(tiles)
-        outputs = [  # dispatched together: the device runs one while Python sends the next
-            linearise_step(
+
+        def evaluate_tile(tile: _Tile):
+            outputs = linearise_step(
                 tile.arrays,
                 _put(flat[tile.lanes][None]),
                 batch.spec,
@@ -258,28 +294,34 @@ def refine(
                 tile.upper,
                 newton=newton,
             )
-            for tile in touched
-        ]
+            return tuple(np.asarray(output) for output in outputs)
+
         f = np.full(total, np.inf)  # lanes left out are frozen: their values are not used
         step = np.zeros_like(flat)
+        outputs = run_calls([partial(evaluate_tile, tile) for tile in touched], pool)
         for tile, (f_tile, step_tile) in zip(touched, outputs, strict=True):
-            f[tile.lanes] = np.asarray(f_tile)
-            step[tile.lanes] = np.asarray(step_tile)
+            f[tile.lanes] = f_tile
+            step[tile.lanes] = step_tile
         return f, step
 
     # a chunk's padding problems (copies of its first) are left where they start: in tiles,
     # their lanes are never evaluated
     real = np.tile(np.arange(chunk.size) < len(chunk.items), points) if FREEZE_PADDING else None
-    flat, f, evaluations = projected_gauss_newton(
-        evaluate_tiles if in_tiles else evaluate_all,
-        theta.reshape(-1, 3),
-        lower,
-        upper,
-        iterations,
-        patience=patience,
-        tolerance=tolerance,
-        solve=real,
-    )
+    pool = _tile_pool(in_tiles)
+    try:
+        flat, f, evaluations = projected_gauss_newton(
+            evaluate_tiles if in_tiles else evaluate_all,
+            theta.reshape(-1, 3),
+            lower,
+            upper,
+            iterations,
+            patience=patience,
+            tolerance=tolerance,
+            solve=real,
+        )
+    finally:
+        if pool is not None:
+            pool.shutdown()
     return flat.reshape(theta.shape), f.reshape(points, chunk.size), evaluations
 
 

@@ -180,6 +180,34 @@ def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
     np.testing.assert_allclose(tiled.objective, whole.objective, rtol=2e-7)
 
 
+def test_tiles_on_threads_give_the_results_of_one_thread(monkeypatch):
+    # the tiles of an evaluation run on search.TILE_THREADS threads (XLA's CPU client runs one
+    # thread's calls one after another): each tile is the same computation on any thread
+    import threading
+
+    import sostiae_jax.search as search
+
+    plants = [([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])]
+    monkeypatch.setattr(search, "WHOLE_LANES", 0)
+    monkeypatch.setattr(search, "REFINE_TILE", 5)  # the shapes of the test above
+    monkeypatch.setattr(search, "POLISH_TILE", 2)
+    monkeypatch.setattr(search, "TILE_THREADS", 1)
+    one = sj.tune_batch(plants, ts=2.5, po=1.0)
+    ran_on = []
+    original = search.linearise_step
+
+    def recording(*args, **kwargs):
+        ran_on.append(threading.current_thread() is threading.main_thread())
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(search, "linearise_step", recording)
+    monkeypatch.setattr(search, "TILE_THREADS", 2)
+    two = sj.tune_batch(plants, ts=2.5, po=1.0)
+    assert False in ran_on and True in ran_on  # tiles on the pool, a lone tile on the caller
+    assert [r.to_dict() for r in two] == [r.to_dict() for r in one]
+    np.testing.assert_array_equal(two.kp, one.kp)
+
+
 @pytest.mark.parametrize("kind", ["delay", "sampled"])
 def test_tiles_of_dead_time_and_sampled_chunks_change_no_result(monkeypatch, kind):
     # the tiles gather every array of the chunk's kernel (delay line, controller period)
