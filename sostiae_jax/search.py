@@ -26,8 +26,9 @@ Per problem (``P`` of a chunk, each one or more lanes):
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -129,12 +130,8 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
         blocks = [
             partial(block, batch, padded[k * per_call : (k + 1) * per_call]) for k in range(calls)
         ]
-        pool = _tile_pool(calls > 1)  # the blocks on threads of their own, as tiles
-        try:
+        with _tile_pool(calls > 1) as pool:  # the blocks on threads, as tiles
             value = np.concatenate(run_calls(blocks, pool))[:points]
-        finally:
-            if pool is not None:
-                pool.shutdown()
         values.append(value.reshape(-1))
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
 
@@ -180,8 +177,15 @@ def run_calls(calls: Sequence[Callable[[], Any]], pool: ThreadPoolExecutor | Non
     return list(pool.map(lambda call: call(), calls))
 
 
-def _tile_pool(tiled: bool) -> ThreadPoolExecutor | None:
-    return ThreadPoolExecutor(TILE_THREADS) if tiled and TILE_THREADS > 1 else None
+@contextmanager
+def _tile_pool(several: bool) -> Iterator[ThreadPoolExecutor | None]:
+    """A pool of :data:`TILE_THREADS` threads for one evaluation loop (none for a single call
+    or one thread), shut down when the loop ends."""
+    if not several or TILE_THREADS < 2:
+        yield None
+        return
+    with ThreadPoolExecutor(TILE_THREADS) as pool:
+        yield pool
 
 
 def pack_tiles(live: np.ndarray, size: int) -> np.ndarray:
@@ -307,8 +311,7 @@ def refine(
     # a chunk's padding problems (copies of its first) are left where they start: in tiles,
     # their lanes are never evaluated
     real = np.tile(np.arange(chunk.size) < len(chunk.items), points) if FREEZE_PADDING else None
-    pool = _tile_pool(in_tiles)
-    try:
+    with _tile_pool(in_tiles) as pool:
         flat, f, evaluations = projected_gauss_newton(
             evaluate_tiles if in_tiles else evaluate_all,
             theta.reshape(-1, 3),
@@ -319,9 +322,6 @@ def refine(
             tolerance=tolerance,
             solve=real,
         )
-    finally:
-        if pool is not None:
-            pool.shutdown()
     return flat.reshape(theta.shape), f.reshape(points, chunk.size), evaluations
 
 
