@@ -112,6 +112,7 @@ class _Program:
         self._name = f"{function.__module__}.{function.__qualname__}"
         self._loaded: dict[Any, Any] = {}
         self._first_calls: dict[Any, threading.Lock] = {}  # per key
+        self._warmed: set[Any] = set()  # keys warmed without the store (jax.jit holds them)
         _PROGRAMS.add(self)
         update_wrapper(self, function)
 
@@ -128,18 +129,52 @@ class _Program:
             key, dynamic = self._key(args, kwargs)
         except Exception:  # noqa: BLE001 (placed arrays, or bad input: jax.jit says what)
             return self.top(*args, **kwargs)
+        compiled, output = self._ready(store, key, args, kwargs, dynamic)
+        return output if output is not None else compiled(*dynamic[0], **dynamic[1])
+
+    def warm(self, *args: Any, **kwargs: Any) -> None:
+        """Make ready the program of this call (load it from the :func:`program_store`, or
+        compile it, and store it) without waiting for the call: on another thread while the
+        caller works on, the compile of a later stage overlaps the work of this one. A no-op
+        once the program is ready; a later call of the program waits for a warm-up under way
+        instead of compiling it again. Making it ready may run the call once (the store's
+        check of its copy; without the store, jax.jit compiles on a call); the output is
+        dropped. Errors are not raised here: the call itself raises them."""
+        import jax
+
+        try:
+            key, dynamic = self._key(args, kwargs)
+        except Exception:  # noqa: BLE001 (placed arrays, or bad input: the call says what)
+            return
+        store = program_store()
+        if store is not None:
+            self._ready(store, key, args, kwargs, dynamic)
+            return
+        if key in self._warmed:
+            return
+        with self._first_calls.setdefault(key, threading.Lock()):
+            if key not in self._warmed:  # (jax.jit compiles once for threads calling at once)
+                jax.block_until_ready(self.top(*args, **kwargs))
+                self._warmed.add(key)
+
+    def _ready(
+        self, store: str, key: Any, args: tuple, kwargs: dict, dynamic: tuple[tuple, dict]
+    ) -> tuple[Any, Any]:
+        """``(program, output)``: the compiled program of ``key``, loaded or compiled now
+        (:meth:`_load_or_compile`; ``output``: the call's, if that ran it, else ``None``)."""
         compiled = self._loaded.get(key)
-        if compiled is None:
-            # one thread compiles (or loads) a program; others calling it meanwhile wait for
-            # it instead of compiling and storing it again (the runner tunes chunks on threads)
-            with self._first_calls.setdefault(key, threading.Lock()):
-                compiled = self._loaded.get(key)
-                if compiled is None:
-                    compiled, output = self._load_or_compile(store, key, args, kwargs, dynamic)
-                    self._loaded[key] = compiled
-                    if output is not None:
-                        return output
-        return compiled(*dynamic[0], **dynamic[1])
+        if compiled is not None:
+            return compiled, None
+        # one thread compiles (or loads) a program; others calling it meanwhile wait for it
+        # instead of compiling and storing it again (the runner tunes chunks on threads, and
+        # warms the programs of a chunk's later stages on another)
+        with self._first_calls.setdefault(key, threading.Lock()):
+            compiled = self._loaded.get(key)
+            if compiled is not None:
+                return compiled, None
+            compiled, output = self._load_or_compile(store, key, args, kwargs, dynamic)
+            self._loaded[key] = compiled
+            return compiled, output
 
     def _key(self, args: tuple, kwargs: dict) -> tuple[Any, tuple[tuple, dict]]:
         """``(key, (dynamic args, dynamic kwargs))``: the key names the compiled program of this
@@ -280,6 +315,7 @@ def clear_programs() -> None:
     for program in list(_PROGRAMS):
         program._loaded.clear()
         program._first_calls.clear()
+        program._warmed.clear()
     jax.clear_caches()
 
 

@@ -25,7 +25,7 @@ from .result import BatchResult, RobustResult, Status, TuneResult
 from .search import SearchOutcome
 from .stability import lanes_poles, loop_batch, stability_margin
 
-__all__ = ["report_chunk", "criterion_value", "LIMIT_TOLERANCE"]
+__all__ = ["report_chunk", "warm_report", "criterion_value", "LIMIT_TOLERANCE"]
 
 #: A result whose Ms, Mt, peak |u| or high-frequency gain exceeds its limit by more than this
 #: fraction gets the matching ``*_limit_exceeded`` status.
@@ -239,12 +239,25 @@ def _is_pi(group: Group) -> np.ndarray:
     return np.array([m.case.structure == "PI" for m in group.members])
 
 
-def _group_runs(group: Group, gains: np.ndarray):
-    check()
+def _runs_arguments(group: Group, gains: np.ndarray) -> tuple:
+    """The arguments of :func:`~sostiae_jax.objective.simulate_runs` for ``group``'s lanes
+    at absolute ``gains`` ``(lanes, 3)``."""
     batch = group.report
     spec = batch.spec._replace(use_load=False, use_u=False, use_freq=False, use_noise=False)
-    y, u, y_load = simulate_runs(batch.arrays, _put(gains), spec)
+    return batch.arrays, _put(gains), spec
+
+
+def _group_runs(group: Group, gains: np.ndarray):
+    check()
+    y, u, y_load = simulate_runs(*_runs_arguments(group, gains))
     return np.asarray(y), np.asarray(u), np.asarray(y_load)
+
+
+def warm_report(chunk: Chunk) -> None:
+    """Make ready the programs of :func:`report_chunk` (the responses every result reports;
+    see :meth:`sostiae_jax._setup._Program.warm`)."""
+    for group in chunk.groups:
+        simulate_runs.warm(*_runs_arguments(group, np.zeros((len(group.slots), 3))))
 
 
 def _robust_status(results: list[TuneResult]) -> Status:

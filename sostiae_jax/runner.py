@@ -35,7 +35,8 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import (
     FIRST_COMPLETED,
     Executor,
@@ -45,17 +46,18 @@ from concurrent.futures import (
     wait,
 )
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from functools import partial
 from typing import Any
 
 from ._setup import relieve_map_pressure
-from .batching import Prepared, Problem, make_chunk, plan_chunks, prepare
+from .batching import Chunk, Prepared, Problem, make_chunk, plan_chunks, prepare
 from .case import Case, TuneOptions
-from .interrupt import check, deferred_sigint
-from .report import report_chunk
-from .search import search_chunk
+from .interrupt import check, deferred_sigint, requested
+from .report import report_chunk, warm_report
+from .search import search_chunk, warm_later_stages
 
-__all__ = ["tune_problems", "run_chunk", "OnChunk", "RESTARTS", "THREADS"]
+__all__ = ["tune_problems", "run_chunk", "OnChunk", "RESTARTS", "THREADS", "COMPILE_AHEAD"]
 
 _log = logging.getLogger(__name__)
 
@@ -66,8 +68,48 @@ def run_chunk(items: Sequence[Prepared], options: TuneOptions) -> list[Any]:
     """Search and report one chunk of prepared problems (in this process)."""
     relieve_map_pressure()
     chunk = make_chunk(list(items), options.chunk_size)
-    outcome = search_chunk(chunk, options)
-    return report_chunk(chunk, outcome, options)
+    with _compiled_ahead(chunk, options):
+        outcome = search_chunk(chunk, options)
+        return report_chunk(chunk, outcome, options)
+
+
+#: Whether :func:`run_chunk` makes the programs of a chunk's later stages ready on a thread
+#: of its own while the search grid's stages run (:func:`_compiled_ahead`).
+COMPILE_AHEAD = True
+
+
+def _warm_ahead(chunk: Chunk, options: TuneOptions) -> None:
+    """The programs of ``chunk``'s ranking and polish on the reporting grid, then of its report,
+    made ready in the order the chunk needs them; stops at a Ctrl-C, and leaves any error to
+    the stage's own call (which raises it)."""
+    for step in (partial(warm_later_stages, chunk, options), partial(warm_report, chunk)):
+        if requested():
+            return
+        try:
+            step()
+        except Exception as error:  # noqa: BLE001 (the call itself compiles and raises)
+            _log.debug("compiling ahead failed: %s", error)
+            return
+
+
+@contextmanager
+def _compiled_ahead(chunk: Chunk, options: TuneOptions) -> Iterator[None]:
+    """Within the block (a chunk's search and report), :func:`_warm_ahead` runs on a thread
+    of the package's own, joined when the block ends: a cold process traces, lowers and
+    compiles the reporting grid's programs while the search grid's run, and a stage that
+    meets its program still compiling waits for it (:meth:`sostiae_jax._setup._Program.warm`).
+    Once the programs are ready (a second call), the thread only looks them up."""
+    if not COMPILE_AHEAD:
+        yield
+        return
+    thread = threading.Thread(
+        target=_warm_ahead, args=(chunk, options), name="sostiae-jax-ahead", daemon=True
+    )
+    thread.start()
+    try:
+        yield
+    finally:
+        thread.join()
 
 
 #: Chunks run at once in this process by default (at most the machine's cores): set (b) of

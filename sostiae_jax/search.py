@@ -52,6 +52,7 @@ __all__ = [
     "pack_tiles",
     "stable_candidates",
     "search_chunk",
+    "warm_later_stages",
 ]
 
 #: Relative gain below which a polish iteration counts as no progress, and how many such
@@ -111,6 +112,20 @@ def point_blocks(points: int, lanes: int) -> tuple[int, int]:
     return calls, -(-points // calls)
 
 
+def _objective_blocks(chunk: Chunk, role: str, theta: np.ndarray):
+    """Per group of ``chunk``: its ``role`` batch and the blocks of theta ``(G, P, 3)`` that
+    :func:`objective_values` evaluates, ``(points per call, group lanes, 3)`` each (the last
+    padded by repeating its last point)."""
+    points = theta.shape[0]
+    for group in chunk.groups:
+        lane_theta = theta[:, _lane_problems(group)]
+        calls, per_call = point_blocks(points, lane_theta.shape[1])
+        padded = np.concatenate(
+            [lane_theta, np.repeat(lane_theta[-1:], calls * per_call - points, axis=0)]
+        )
+        yield group.batch(role), [padded[k * per_call : (k + 1) * per_call] for k in range(calls)]
+
+
 def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     """The (aggregate) objective of every problem at theta ``(G, P, 3)`` -> ``(G, P)``."""
     points = theta.shape[0]
@@ -120,18 +135,10 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
     def block(batch, padded: np.ndarray) -> np.ndarray:
         return np.asarray(objective(batch.arrays, _put(padded), batch.spec))
 
-    for group in chunk.groups:
-        batch = group.batch(role)
-        lane_theta = theta[:, _lane_problems(group)]
-        calls, per_call = point_blocks(points, lane_theta.shape[1])
-        padded = np.concatenate(
-            [lane_theta, np.repeat(lane_theta[-1:], calls * per_call - points, axis=0)]
-        )
-        blocks = [
-            partial(block, batch, padded[k * per_call : (k + 1) * per_call]) for k in range(calls)
-        ]
-        with _tile_pool(calls > 1) as pool:  # the blocks on threads, as tiles
-            value = np.concatenate(run_calls(blocks, pool))[:points]
+    for batch, blocks in _objective_blocks(chunk, role, theta):
+        calls = [partial(block, batch, padded) for padded in blocks]
+        with _tile_pool(len(calls) > 1) as pool:  # the blocks on threads, as tiles
+            value = np.concatenate(run_calls(calls, pool))[:points]
         values.append(value.reshape(-1))
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
 
@@ -213,6 +220,110 @@ class _Tile:
         self.arrays, self.weights, self.quadratic, self.lower, self.upper = jax.device_put(host)
 
 
+class _Refinement:
+    """The evaluations of :func:`refine` of ``points`` points per problem of ``chunk`` on the
+    ``role`` grid: one jitted call for a chunk of single-lane problems, in tiles for one longer
+    than a tile, per group with the step on the host for several-member problems."""
+
+    def __init__(self, chunk: Chunk, role: str, points: int):
+        self.chunk, self.role, self.points = chunk, role, points
+        self.members = chunk.members(points)
+        self.lower = np.tile(chunk.lower, (points, 1))
+        self.upper = np.tile(chunk.upper, (points, 1))
+        self.tiled = []
+        for group in chunk.groups:
+            quadratic = group.batch(role).quadratic
+            self.tiled.append(
+                (
+                    np.tile(group.batch(role).weights, (1, points)),
+                    None if quadratic is None else np.tile(quadratic, (1, points)),
+                )
+            )
+        self.total = points * chunk.size
+        self.newton = role == "report"  # the polish: Newton on the interpolated model
+        self.size = POLISH_TILE if self.newton else REFINE_TILE
+        self.in_tiles = self.members is None and self.total > max(self.size, WHOLE_LANES)
+        self.tiles: list[_Tile] = []
+        self.pool: ThreadPoolExecutor | None = None
+        if self.members is None and not self.in_tiles:  # single-lane problems: step on device
+            weights, quadratic = self.tiled[0]
+            self.device_weights = _put(weights)
+            self.device_quadratic = None if quadratic is None else _put(quadratic)
+
+    def _whole(self, flat: np.ndarray) -> tuple:
+        """The arguments of :func:`linearise_step` for the whole chunk at ``flat``."""
+        batch = self.chunk.groups[0].batch(self.role)
+        theta = _put(flat.reshape(self.points, self.chunk.size, 3))
+        weights, quadratic = self.device_weights, self.device_quadratic
+        return (batch.arrays, theta, batch.spec, weights, quadratic, self.lower, self.upper)
+
+    def _tile(self, tile: _Tile, flat: np.ndarray) -> tuple:
+        """The arguments of :func:`linearise_step` for ``tile`` at ``flat``."""
+        spec = self.chunk.groups[0].batch(self.role).spec
+        theta = _put(flat[tile.lanes][None])
+        return (tile.arrays, theta, spec, tile.weights, tile.quadratic, tile.lower, tile.upper)
+
+    def _groups(self, flat: np.ndarray):
+        """Per group: the :func:`linearise` arguments at ``flat``, the model's weights."""
+        current = flat.reshape(self.points, self.chunk.size, 3)
+        for group, (weights, quadratic) in zip(self.chunk.groups, self.tiled, strict=True):
+            batch = group.batch(self.role)
+            lane_theta = _put(current[:, _lane_problems(group)])
+            yield (batch.arrays, lane_theta, batch.spec), weights, quadratic
+
+    def evaluate(self, flat: np.ndarray, active: np.ndarray):
+        """``(f, step)`` at ``flat`` ``(G P, 3)`` (see :func:`projected_gauss_newton`)."""
+        check()
+        if self.in_tiles:
+            return self._evaluate_tiles(flat, active)
+        if self.members is None:
+            f, step = linearise_step(*self._whole(flat), newton=self.newton)
+            return np.asarray(f), np.asarray(step)
+        models = [(linearise(*args), w, q) for args, w, q in self._groups(flat)]
+        f_lanes = np.concatenate([np.asarray(lin.f).reshape(-1) for lin, _, _ in models])
+        step = gauss_newton_step(models, flat, self.lower, self.upper, self.members)
+        return aggregate(f_lanes, self.members), step
+
+    def _evaluate_tiles(self, flat: np.ndarray, active: np.ndarray):
+        live = np.nonzero(active)[0]
+        size, tiles = self.size, self.tiles
+        touched = [tile for tile in tiles if active[tile.lanes].any()]
+        if not tiles or len(touched) > -(-live.size // size):  # (re)pack the active lanes
+            batch = self.chunk.groups[0].batch(self.role)
+            tiles[:] = [
+                _Tile(batch, lanes, self.chunk.size, self.lower, self.upper)
+                for lanes in pack_tiles(live, size)
+            ]
+            touched = list(tiles)
+
+        def evaluate_tile(tile: _Tile):
+            outputs = linearise_step(*self._tile(tile, flat), newton=self.newton)
+            return tuple(np.asarray(output) for output in outputs)
+
+        f = np.full(self.total, np.inf)  # lanes left out are frozen: their values are not used
+        step = np.zeros_like(flat)
+        outputs = run_calls([partial(evaluate_tile, tile) for tile in touched], self.pool)
+        for tile, (f_tile, step_tile) in zip(touched, outputs, strict=True):
+            f[tile.lanes] = f_tile
+            step[tile.lanes] = step_tile
+        return f, step
+
+    def warm(self) -> None:
+        """Make ready the programs of the evaluations (see :meth:`_setup._Program.warm`), at
+        the lower bounds (any point has the same programs)."""
+        flat = self.lower.copy()
+        if self.in_tiles:
+            batch = self.chunk.groups[0].batch(self.role)
+            lanes = pack_tiles(np.arange(self.total), self.size)[0]
+            tile = _Tile(batch, lanes, self.chunk.size, self.lower, self.upper)
+            linearise_step.warm(*self._tile(tile, flat), newton=self.newton)
+        elif self.members is None:
+            linearise_step.warm(*self._whole(flat), newton=self.newton)
+        else:
+            for args, _, _ in self._groups(flat):
+                linearise.warm(*args)
+
+
 def refine(
     chunk: Chunk,
     role: str,
@@ -229,100 +340,35 @@ def refine(
     Returns ``(theta (G, P, 3), f (G, P), evaluations)``.
     """
     points = theta.shape[0]
-    members = chunk.members(points)
-    lower = np.tile(chunk.lower, (points, 1))
-    upper = np.tile(chunk.upper, (points, 1))
-    tiled = []
-    for group in chunk.groups:
-        quadratic = group.batch(role).quadratic
-        tiled.append(
-            (
-                np.tile(group.batch(role).weights, (1, points)),
-                None if quadratic is None else np.tile(quadratic, (1, points)),
-            )
-        )
-    total = points * chunk.size
-    newton = role == "report"  # the polish: Newton on the interpolated model (gauss_newton)
-    size = POLISH_TILE if newton else REFINE_TILE
-    tiles: list[_Tile] = []
-    in_tiles = members is None and total > max(size, WHOLE_LANES)
-    if members is None and not in_tiles:  # one group of single-lane problems: step on device
-        device_weights = _put(tiled[0][0])
-        device_quadratic = None if tiled[0][1] is None else _put(tiled[0][1])
-
-    def evaluate_all(flat: np.ndarray, active: np.ndarray):
-        check()
-        current = flat.reshape(points, chunk.size, 3)
-        if members is None:
-            batch = chunk.groups[0].batch(role)
-            f, step = linearise_step(
-                batch.arrays,
-                _put(current),
-                batch.spec,
-                device_weights,
-                device_quadratic,
-                lower,
-                upper,
-                newton=newton,
-            )
-            return np.asarray(f), np.asarray(step)
-        models = []
-        for group, (weights, quadratic) in zip(chunk.groups, tiled, strict=True):
-            batch = group.batch(role)
-            lane_theta = _put(current[:, _lane_problems(group)])
-            lin = linearise(batch.arrays, lane_theta, batch.spec)
-            models.append((lin, weights, quadratic))
-        f_lanes = np.concatenate([np.asarray(lin.f).reshape(-1) for lin, _, _ in models])
-        step = gauss_newton_step(models, flat, lower, upper, members)
-        return aggregate(f_lanes, members), step
-
-    def evaluate_tiles(flat: np.ndarray, active: np.ndarray):
-        check()
-        live = np.nonzero(active)[0]
-        touched = [tile for tile in tiles if active[tile.lanes].any()]
-        batch = chunk.groups[0].batch(role)
-        if not tiles or len(touched) > -(-live.size // size):  # (re)pack the active lanes
-            tiles[:] = [
-                _Tile(batch, lanes, chunk.size, lower, upper) for lanes in pack_tiles(live, size)
-            ]
-            touched = list(tiles)
-
-        def evaluate_tile(tile: _Tile):
-            outputs = linearise_step(
-                tile.arrays,
-                _put(flat[tile.lanes][None]),
-                batch.spec,
-                tile.weights,
-                tile.quadratic,
-                tile.lower,
-                tile.upper,
-                newton=newton,
-            )
-            return tuple(np.asarray(output) for output in outputs)
-
-        f = np.full(total, np.inf)  # lanes left out are frozen: their values are not used
-        step = np.zeros_like(flat)
-        outputs = run_calls([partial(evaluate_tile, tile) for tile in touched], pool)
-        for tile, (f_tile, step_tile) in zip(touched, outputs, strict=True):
-            f[tile.lanes] = f_tile
-            step[tile.lanes] = step_tile
-        return f, step
-
+    refinement = _Refinement(chunk, role, points)
     # a chunk's padding problems (copies of its first) are left where they start: in tiles,
     # their lanes are never evaluated
     real = np.tile(np.arange(chunk.size) < len(chunk.items), points) if FREEZE_PADDING else None
-    with _tile_pool(in_tiles) as pool:
+    with _tile_pool(refinement.in_tiles) as refinement.pool:
         flat, f, evaluations = projected_gauss_newton(
-            evaluate_tiles if in_tiles else evaluate_all,
+            refinement.evaluate,
             theta.reshape(-1, 3),
-            lower,
-            upper,
+            refinement.lower,
+            refinement.upper,
             iterations,
             patience=patience,
             tolerance=tolerance,
             solve=real,
         )
     return flat.reshape(theta.shape), f.reshape(points, chunk.size), evaluations
+
+
+def warm_later_stages(chunk: Chunk, options: TuneOptions) -> None:
+    """Make ready the programs of the search's stages on the reporting grid (the ranking of
+    the refined points and the polish; see :meth:`_setup._Program.warm`), so that, run on
+    another thread while the search grid's stages run, their compiles overlap that work."""
+    if options.method != "gauss-newton":
+        return
+    points = min(options.refine, options.starts)
+    for batch, blocks in _objective_blocks(chunk, "report", np.zeros((points, chunk.size, 3))):
+        objective.warm(batch.arrays, _put(blocks[0]), batch.spec)
+    if options.polish_iterations > 0:
+        _Refinement(chunk, "report", 1).warm()
 
 
 def _loops(group: Group):

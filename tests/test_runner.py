@@ -302,3 +302,53 @@ def test_a_killed_worker_of_the_local_pool_is_replaced(serial, monkeypatch, tmp_
     assert sorted(seen) == CHUNKS  # every chunk once: none lost, none twice
     assert "a worker process died" in caplog.text
     assert_identical(batch, serial)
+
+
+def test_compiling_ahead_changes_no_result(serial, monkeypatch):
+    monkeypatch.setattr(runner, "COMPILE_AHEAD", False)
+    assert_identical(sj.tune_cases(CASES, OPTIONS, threads=1), serial)
+
+
+def test_a_chunk_warms_its_later_programs_on_a_thread_of_its_own(monkeypatch):
+    # the reporting grid's programs, then the report's, on a thread joined with the chunk
+    seen = []
+
+    def stages(chunk, options):
+        seen.append(("stages", threading.current_thread().name, chunk.size, options))
+
+    def report(chunk):
+        seen.append(("report", threading.current_thread().name, chunk.size, None))
+
+    monkeypatch.setattr(runner, "warm_later_stages", stages)
+    monkeypatch.setattr(runner, "warm_report", report)
+    sj.tune_cases(CASES, OPTIONS, threads=1)
+    assert seen == [
+        (step, "sostiae-jax-ahead", 2, options)
+        for _ in CHUNKS
+        for step, options in (("stages", OPTIONS), ("report", None))
+    ]
+    assert not [t for t in threading.enumerate() if t.name == "sostiae-jax-ahead"]
+    seen.clear()
+    monkeypatch.setattr(runner, "COMPILE_AHEAD", False)
+    sj.tune_cases(CASES, OPTIONS, threads=1)
+    assert seen == []
+
+
+def test_compiling_ahead_leaves_errors_to_the_stages_and_stops_at_ctrl_c(serial, monkeypatch):
+    from sostiae_jax import interrupt
+
+    def failing(chunk, options):
+        raise RuntimeError("a warm-up that fails")
+
+    reported = []
+    monkeypatch.setattr(runner, "warm_later_stages", failing)
+    monkeypatch.setattr(runner, "warm_report", reported.append)
+    assert_identical(sj.tune_cases(CASES, OPTIONS, threads=1), serial)
+    assert reported == []  # nothing more is warmed after an error
+    monkeypatch.setattr(runner, "warm_later_stages", lambda chunk, options: reported.append(1))
+    interrupt.request()
+    try:
+        runner._warm_ahead(None, OPTIONS)  # a stop asked for: nothing is warmed
+    finally:
+        interrupt._EVENT.clear()
+    assert reported == []

@@ -229,3 +229,67 @@ def test_tiles_of_dead_time_and_sampled_chunks_change_no_result(monkeypatch, kin
         np.testing.assert_allclose(getattr(tiled, key), getattr(whole, key), rtol=2e-5, atol=1e-9)
     np.testing.assert_allclose(tiled.objective, whole.objective, rtol=2e-7)
     assert all(r.stable for r in tiled)
+
+
+@pytest.mark.parametrize("layout", ["whole", "tiles", "robust"])
+def test_warming_the_later_stages_readies_the_programs_they_call(monkeypatch, layout):
+    # the runner warms a chunk's reporting-grid programs on another thread while its search
+    # grid's stages run (runner.COMPILE_AHEAD): each program it warms must be one that the
+    # ranking, the polish or the report then calls, and every one of theirs must be warmed
+    from sostiae_jax import _setup, report, runner
+    from sostiae_jax import search as search_module
+    from sostiae_jax.batching import Problem, make_chunk, prepare
+
+    warmed, called = [], []
+    real_warm, real_call = _setup._Program.warm, _setup._Program.__call__
+
+    def warm(self, *args, **kwargs):
+        warmed.append((self._name, self._key(args, kwargs)[0]))
+        return real_warm(self, *args, **kwargs)
+
+    def call(self, *args, **kwargs):
+        try:
+            called.append((self._name, self._key(args, kwargs)[0]))
+        except AttributeError:  # a call under a trace (inside another program)
+            pass
+        return real_call(self, *args, **kwargs)
+
+    monkeypatch.setattr(_setup._Program, "warm", warm)
+    monkeypatch.setattr(_setup._Program, "__call__", call)
+    monkeypatch.setattr(runner, "COMPILE_AHEAD", False)  # warmed below, on this thread
+    plants = [([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])]
+    if layout == "tiles":  # the shapes of the tests above
+        monkeypatch.setattr(search_module, "WHOLE_LANES", 0)
+        monkeypatch.setattr(search_module, "REFINE_TILE", 5)
+        monkeypatch.setattr(search_module, "POLISH_TILE", 2)
+    if layout == "robust":
+        # test_robust's gain family (its shapes): three members per problem
+        family = sj.plant_family("k/(s+1)^3", points=3, k=(0.7, 1.4))
+        members = tuple(sj.make_case(p, 4.0, 5.0, "PID") for p in family)
+        problems = [Problem(members, "max", (1 / 3,) * 3)]
+        options = sj.TuneOptions()
+    else:
+        problems = [Problem((sj.make_case(plant, 2.5, 1.0),)) for plant in plants]
+        options = sj.TuneOptions()
+    chunk = make_chunk([prepare(problem, options) for problem in problems], options.chunk_size)
+    search_module.warm_later_stages(chunk, options)
+    report.warm_report(chunk)
+    ahead = set(warmed)
+    assert {name.rsplit(".", 1)[1] for name, _ in ahead} == {
+        "objective",
+        "linearise" if layout == "robust" else "linearise_step",
+        "simulate_runs",
+    }
+    called.clear()
+    search_module.search_chunk(chunk, options)
+    searched = set(called)
+    report.report_chunk(chunk, search_module.search_chunk(chunk, options), options)
+    assert ahead <= set(called)
+    # the reporting grid's programs are all warmed: those the search calls and the report's
+    spec = chunk.groups[0].report.spec
+    reporting = {
+        (name, key)
+        for name, key in set(called)
+        if any(value == spec for _, value in key[2]) or name.endswith("simulate_runs")
+    }
+    assert reporting <= ahead and searched - reporting  # (and the search grid's are not)

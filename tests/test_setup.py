@@ -294,8 +294,9 @@ def test_clearing_the_programs_drops_those_loaded_from_the_store(store):
         return x / 2.0
 
     assert float(program(4.0)) == 2.0 and program._cache_size() == 1
+    program._warmed.add("a key warmed without the store")
     _setup.clear_programs()
-    assert program._cache_size() == 0
+    assert program._cache_size() == 0 and not program._warmed
     assert float(program(4.0)) == 2.0
 
 
@@ -365,3 +366,76 @@ def test_threads_calling_a_new_program_at_once_compile_and_store_it_once(store, 
     np.testing.assert_array_equal(results["first"], [0.0, 2.0, 6.0])
     np.testing.assert_array_equal(results["same"], [2.0, 6.0, 12.0])
     np.testing.assert_array_equal(results["other"], [0.0, 2.0, 6.0, 12.0])
+
+
+def test_a_warmed_program_is_ready_for_its_call_and_a_second_warm_is_a_no_op(store, monkeypatch):
+    """The runner warms a chunk's later programs on another thread (runner.COMPILE_AHEAD):
+    warm compiles and stores the call's program, the call then compiles nothing, a warm of a
+    ready program does nothing, and a call arriving while a warm compiles waits for it."""
+    import threading
+
+    import jax.numpy as jnp
+
+    compiled = []
+    entered = threading.Event()
+    release = threading.Event()
+    real = _setup._compile
+
+    def counting(lowered, options):
+        compiled.append(lowered.args_info[0][0].shape)
+        entered.set()
+        assert release.wait(30)
+        return real(lowered, options)
+
+    monkeypatch.setattr(_setup, "_compile", counting)
+
+    @_setup.jit
+    def program(x):
+        return jnp.cumsum(x) + 1.0
+
+    warming = threading.Thread(target=program.warm, args=(np.zeros(3),))
+    warming.start()
+    assert entered.wait(30)
+    result = {}
+    caller = threading.Thread(target=lambda: result.update(y=np.asarray(program(np.ones(3)))))
+    caller.start()
+    caller.join(0.5)
+    assert caller.is_alive()  # waits for the warm-up rather than compiling it again
+    release.set()
+    warming.join(30)
+    caller.join(30)
+    assert compiled == [(3,)] and len(_stored(store)) == 1
+    np.testing.assert_array_equal(result["y"], [2.0, 3.0, 4.0])
+    program.top = None  # nothing more may be lowered
+    program.warm(np.zeros(3))
+    np.testing.assert_array_equal(program(np.arange(3.0)), [1.0, 2.0, 4.0])
+    assert compiled == [(3,)]
+
+
+def test_without_the_store_warm_compiles_through_jax_jit_once(monkeypatch):
+    import jax
+    import jax.numpy as jnp
+
+    monkeypatch.setattr(_setup, "program_store", lambda: None)
+    compiles = []
+
+    def listen(name, *args, **kwargs):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+
+        @_setup.jit
+        def program(x):
+            return jnp.cumprod(x) - 1.0
+
+        program.warm(np.full(5, 2.0))
+        assert len(compiles) == 1
+        program.warm(np.full(5, 3.0))  # ready: nothing runs or compiles
+        np.testing.assert_array_equal(program(np.full(5, 2.0)), [1.0, 3.0, 7.0, 15.0, 31.0])
+        assert len(compiles) == 1
+        program.warm("not an array")  # bad input: the call itself raises, not the warm-up
+        assert len(program._warmed) == 1  # (clear_programs empties it, see above)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
