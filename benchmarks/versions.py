@@ -8,7 +8,8 @@
 For each checkout: set (a) of throughput.py (264 cases, PID, the default options; ``--cases N``
 repeats it to N cases; ``--set b``: the 38 cases of set (b), built by the checkout under test,
 which older checkouts may lack), the first call in a fresh process (compiles included) and the
-second (warm; ``--once``: no second call), and the sum of the objectives; ``--chunk-size N``
+second (warm; ``--once``: no second call), the first call's process CPU time (and so the
+cores it kept busy on average), and the sum of the objectives; ``--chunk-size N``
 passes ``TuneOptions(chunk_size=N)``. No persistent compile cache, unless ``--cache DIR``: each
 checkout then keeps its own in ``DIR/<n>`` (n its position in the list's distinct checkouts),
 so a checkout's second run in the list meets a warm cache.
@@ -38,12 +39,15 @@ if sys.argv[5] == "b":  # throughput.py's set (b), built by the checkout under t
     cases = throughput._cases(throughput.rows_b())
 count = int(sys.argv[3]) or len(cases); cases = (cases * (count // len(cases) + 1))[:count]
 options = sj.TuneOptions(chunk_size=int(sys.argv[7])) if int(sys.argv[7]) else None
-t0 = time.perf_counter(); r = sj.tune_cases(cases, options); first = time.perf_counter() - t0
+c0 = time.process_time(); t0 = time.perf_counter()
+r = sj.tune_cases(cases, options)
+first = time.perf_counter() - t0; first_cpu = time.process_time() - c0
 second = float("nan")
 if sys.argv[4] == "twice":
     t0 = time.perf_counter(); r = sj.tune_cases(cases, options); second = time.perf_counter() - t0
 print(json.dumps({"checkout": sys.argv[1], "module": sj.__file__, "first_s": first,
-                  "second_s": second, "sum_objective": float(sum(x.objective for x in r))}))
+                  "first_cpu_s": first_cpu, "second_s": second,
+                  "sum_objective": float(sum(x.objective for x in r))}))
 """
 
 
@@ -89,11 +93,15 @@ def main() -> None:
         + (f", persistent caches in {args.cache}" if args.cache else "")
         + (f", chunk_size {args.chunk_size}" if args.chunk_size else "")
     )
-    print("\n| checkout | first call s | second call s | sum of objectives |\n|---|---|---|---|")
+    print(
+        "\n| checkout | first call s | first call CPU s (cores) | second call s "
+        "| sum of objectives |\n|---|---|---|---|---|"
+    )
     for row in rows:
+        cpu = row.get("first_cpu_s", float("nan"))
         print(
-            f"| {row['checkout']} | {row['first_s']:.1f} | {row['second_s']:.2f} | "
-            f"{row['sum_objective']:.6f} |"
+            f"| {row['checkout']} | {row['first_s']:.1f} | {cpu:.1f} ({cpu / row['first_s']:.2f}) "
+            f"| {row['second_s']:.2f} | {row['sum_objective']:.6f} |"
         )
 
 

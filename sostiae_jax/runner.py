@@ -24,6 +24,13 @@ process runs :data:`THREADS` chunks at once (JAX releases the GIL while a progra
 compiled programs are shared). The chunks are cut as for one thread and each is the same
 computation, so the results do not depend on ``threads`` (bit-identical; ``tests/test_runner.py``).
 
+Compiling ahead. A chunk's first run in a process traces, lowers and compiles its programs
+stage by stage; those of its stages on the reporting grid (the ranking, the polish, the
+report's responses) depend only on the chunk's shapes, so :func:`run_chunk` makes them ready on
+a thread of its own while the search grid's stages run (:data:`COMPILE_AHEAD`), and a stage
+that reaches its program while it compiles waits for it. Once they are ready, the thread only
+looks them up.
+
 Ctrl-C (:mod:`sostiae_jax.interrupt`) stops the run after the current jitted call: the pending
 chunks are cancelled, running threads stop at their next jitted call, the package's own worker
 processes are stopped, and :class:`~sostiae_jax.interrupt.Interrupted` (a ``KeyboardInterrupt``)
@@ -74,7 +81,15 @@ def run_chunk(items: Sequence[Prepared], options: TuneOptions) -> list[Any]:
 
 
 #: Whether :func:`run_chunk` makes the programs of a chunk's later stages ready on a thread
-#: of its own while the search grid's stages run (:func:`_compiled_ahead`).
+#: of its own while the search grid's stages run (:func:`_compiled_ahead`). Set (a) of
+#: ``benchmarks/throughput.py`` (264 cases, one chunk), side by side with the commit before in
+#: fresh processes (``benchmarks/versions.py --once``, 2026-12-16, 2-core Xeon VM): first call
+#: 8.0 / 8.1 / 7.6 / 8.5 / 7.2 / 9.0 / 7.8 / 7.5 -> 6.4 / 6.8 / 7.4 / 6.3 / 5.9 / 8.7 / 6.9 /
+#: 6.5 s without a persistent cache (the process keeping 1.47 -> 1.77-1.79 cores busy), 8.2 /
+#: 7.8 / 10.0 / 9.8 / 8.6 / 8.2 -> 7.6 / 6.7 / 10.2 / 6.5 / 6.9 / 6.6 s with a fresh program
+#: store (``--cache``); set (b) (three
+#: chunks, already compiled two at a time) 18.5 / 17.4 -> 16.3 / 15.8 s with a fresh store,
+#: within noise without; second calls and warm-cache processes unchanged; results identical.
 COMPILE_AHEAD = True
 
 
