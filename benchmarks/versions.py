@@ -4,6 +4,7 @@
     python benchmarks/versions.py /tmp/sostiae-0.1 .   # each checkout in its own fresh process
     python benchmarks/versions.py --cases 2048 --once /tmp/ref . /tmp/ref .
     python benchmarks/versions.py --cache /tmp/caches /tmp/ref . /tmp/ref .
+    python benchmarks/versions.py --process /tmp/ref . /tmp/ref .   # whole cold processes
 
 For each checkout: set (a) of throughput.py (264 cases, PID, the default options; ``--cases N``
 repeats it to N cases; ``--set b``: the 38 cases of set (b), built by the checkout under test,
@@ -14,15 +15,22 @@ passes ``TuneOptions(chunk_size=N)``. No persistent compile cache, unless ``--ca
 checkout then keeps its own in ``DIR/<n>`` (n its position in the list's distinct checkouts),
 so a checkout's second run in the list meets a warm cache.
 Set (a) uses only ``make_case`` and ``tune_cases``, which every version has.
+
+``--process``: instead, one whole ``sostiae-jax tune-batch`` process per checkout on the set's
+CSV, timed from the outside as ``throughput.py`` times its cold process (interpreter start,
+import, compiles, the CSV out), each with an empty compile cache of its own (JAX's cache and
+the program store); the sum of the objectives is read from the CSV it writes.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import subprocess
 import sys
+import tempfile
 
 CHILD = r"""
 import json, os, sys, time
@@ -59,7 +67,13 @@ def main() -> None:
     parser.add_argument("--once", action="store_true", help="only the first call")
     parser.add_argument("--cache", default="", help="a persistent compile cache per checkout")
     parser.add_argument("--chunk-size", type=int, default=0, help="TuneOptions.chunk_size")
+    parser.add_argument(
+        "--process", action="store_true", help="whole cold tune-batch processes instead"
+    )
     args = parser.parse_args()
+    if args.process:
+        _processes(args)
+        return
     rows = []
     distinct = list(dict.fromkeys(os.path.abspath(c) for c in args.checkouts))
     for checkout in args.checkouts:
@@ -103,6 +117,41 @@ def main() -> None:
             f"| {row['checkout']} | {row['first_s']:.1f} | {cpu:.1f} ({cpu / row['first_s']:.2f}) "
             f"| {row['second_s']:.2f} | {row['sum_objective']:.6f} |"
         )
+
+
+def _processes(args: argparse.Namespace) -> None:
+    """``--process``: a cold ``tune-batch`` process per checkout, side by side."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from throughput import SETS, whole_process, write_csv
+
+    work = tempfile.mkdtemp(prefix="versions-")
+    path = os.path.join(work, "cases.csv")
+    rows = SETS[args.set][1]()
+    write_csv((rows * (args.cases // len(rows) + 1))[: args.cases] if args.cases else rows, path)
+    print(f"set ({args.set}), {path}: cold tune-batch processes\n")
+    print("| checkout | package run | process s | sum of objectives |\n|---|---|---|---|")
+    saved = os.environ.get("PYTHONPATH"), os.getcwd()
+    os.chdir(work)  # `python -m` puts the working directory first on the path
+    try:
+        for n, checkout in enumerate(args.checkouts):
+            os.environ["PYTHONPATH"] = os.path.abspath(os.path.join(saved[1], checkout))
+            where = subprocess.run(
+                [sys.executable, "-c", "import sostiae_jax; print(sostiae_jax.__file__)"],
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout.strip()
+            cache = os.path.join(work, f"cache-{n}")  # empty: JAX's cache and the program store
+            seconds = whole_process(path, cache)
+            with open(path + ".out.csv", newline="") as file:
+                total = sum(float(row["objective"]) for row in csv.DictReader(file))
+            print(f"| {checkout} | {where} | {seconds:.1f} | {total:.6f} |", flush=True)
+    finally:
+        os.chdir(saved[1])
+        if saved[0] is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = saved[0]
 
 
 if __name__ == "__main__":
