@@ -317,6 +317,27 @@ def test_a_program_follows_jaxs_tracing_configuration(store):
     assert len(_stored(store)) == 1
 
 
+def _holding_compiles(monkeypatch, held: tuple):
+    """From now, the shape of the first argument of each program compiled; a compile of shape
+    ``held`` sets ``entered`` and waits for ``release``. Returns ``(shapes, entered, release)``."""
+    import threading
+
+    compiled: list[tuple] = []
+    entered, release = threading.Event(), threading.Event()
+    real = _setup._compile
+
+    def counting(lowered, options):
+        shape = lowered.args_info[0][0].shape
+        compiled.append(shape)
+        if shape == held:
+            entered.set()
+            assert release.wait(30)
+        return real(lowered, options)
+
+    monkeypatch.setattr(_setup, "_compile", counting)
+    return compiled, entered, release
+
+
 def test_threads_calling_a_new_program_at_once_compile_and_store_it_once(store, monkeypatch):
     """The runner tunes chunks on threads: two threads meeting a program first at the same
     time compile (and store) it once, the second waits for it; a call of another signature
@@ -325,20 +346,8 @@ def test_threads_calling_a_new_program_at_once_compile_and_store_it_once(store, 
 
     import jax.numpy as jnp
 
-    compiled = []
-    entered = threading.Event()
-    release = threading.Event()
-    real = _setup._compile
-
-    def counting(lowered, options):
-        shape = lowered.args_info[0][0].shape
-        compiled.append(shape)
-        if shape == (3,):  # the first compile holds until the other threads have called
-            entered.set()
-            assert release.wait(30)
-        return real(lowered, options)
-
-    monkeypatch.setattr(_setup, "_compile", counting)
+    # the first compile holds until the other threads have called
+    compiled, entered, release = _holding_compiles(monkeypatch, (3,))
 
     @_setup.jit
     def program(x):
@@ -376,18 +385,7 @@ def test_a_warmed_program_is_ready_for_its_call_and_a_second_warm_is_a_no_op(sto
 
     import jax.numpy as jnp
 
-    compiled = []
-    entered = threading.Event()
-    release = threading.Event()
-    real = _setup._compile
-
-    def counting(lowered, options):
-        compiled.append(lowered.args_info[0][0].shape)
-        entered.set()
-        assert release.wait(30)
-        return real(lowered, options)
-
-    monkeypatch.setattr(_setup, "_compile", counting)
+    compiled, entered, release = _holding_compiles(monkeypatch, (3,))
 
     @_setup.jit
     def program(x):
