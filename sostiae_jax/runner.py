@@ -87,9 +87,10 @@ def run_chunk(items: Sequence[Prepared], options: TuneOptions) -> list[Any]:
 #: 8.0 / 8.1 / 7.6 / 8.5 / 7.2 / 9.0 / 7.8 / 7.5 -> 6.4 / 6.8 / 7.4 / 6.3 / 5.9 / 8.7 / 6.9 /
 #: 6.5 s without a persistent cache (the process keeping 1.47 -> 1.77-1.79 cores busy), 8.2 /
 #: 7.8 / 10.0 / 9.8 / 8.6 / 8.2 -> 7.6 / 6.7 / 10.2 / 6.5 / 6.9 / 6.6 s with a fresh program
-#: store (``--cache``); set (b) (three
-#: chunks, already compiled two at a time) 18.5 / 17.4 -> 16.3 / 15.8 s with a fresh store,
-#: within noise without; second calls and warm-cache processes unchanged; results identical.
+#: store (``--cache``); whole cold ``tune-batch`` processes (``versions.py --process``) 11.0 /
+#: 10.0 / 8.6 / 8.1 -> 9.7 / 8.5 / 8.0 / 8.1 s; set (b) (three chunks, already compiled two at
+#: a time) 18.5 / 17.4 -> 16.3 / 15.8 s with a fresh store, within noise without; second calls
+#: and warm-cache processes unchanged; results identical.
 COMPILE_AHEAD = True
 
 
