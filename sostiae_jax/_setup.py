@@ -83,6 +83,8 @@ class _Unkeyed(Exception):
 #: Bumped when the layout of a stored program changes.
 STORE_FORMAT = 1
 _PROGRAMS: weakref.WeakSet[_Program] = weakref.WeakSet()
+#: Bumped by :func:`clear_programs`.
+_GENERATION = [0]
 
 
 class _Program:
@@ -136,12 +138,18 @@ class _Program:
         """Make ready the program of this call (load it from the :func:`program_store`, or
         compile it, and store it) without waiting for the call: on another thread while the
         caller works on, the compile of a later stage overlaps the work of this one. A no-op
-        once the program is ready; a later call of the program waits for a warm-up under way
-        instead of compiling it again. Making it ready may run the call once (the store's
-        check of its copy; without the store, jax.jit compiles on a call); the output is
-        dropped. Errors are not raised here: the call itself raises them."""
+        once the program is ready, and once a stop has been asked for
+        (:func:`sostiae_jax.interrupt.request`, Ctrl-C); a later call of the program waits for
+        a warm-up under way instead of compiling it again. Making it ready may run the call
+        once (the store's check of its copy; without the store, jax.jit compiles on a call);
+        the output is dropped. A call that cannot be keyed is left to the call itself; an
+        error while compiling is raised."""
         import jax
 
+        from .interrupt import requested
+
+        if requested():
+            return
         try:
             key, dynamic = self._key(args, kwargs)
         except Exception:  # noqa: BLE001 (placed arrays, or bad input: the call says what)
@@ -154,14 +162,17 @@ class _Program:
             return
         with self._first_calls.setdefault(key, threading.Lock()):
             if key not in self._warmed:  # (jax.jit compiles once for threads calling at once)
+                generation = _GENERATION[0]
                 jax.block_until_ready(self.top(*args, **kwargs))
-                self._warmed.add(key)
+                if generation == _GENERATION[0]:  # not cleared meanwhile (clear_programs)
+                    self._warmed.add(key)
 
     def _ready(
         self, store: str, key: Any, args: tuple, kwargs: dict, dynamic: tuple[tuple, dict]
     ) -> tuple[Any, Any]:
         """``(program, output)``: the compiled program of ``key``, loaded or compiled now
-        (:meth:`_load_or_compile`; ``output``: the call's, if that ran it, else ``None``)."""
+        (:meth:`_load_or_compile`; ``output``: the call's, if that ran it, else ``None``). A
+        program made ready while :func:`clear_programs` ran is used but not kept."""
         compiled = self._loaded.get(key)
         if compiled is not None:
             return compiled, None
@@ -172,8 +183,10 @@ class _Program:
             compiled = self._loaded.get(key)
             if compiled is not None:
                 return compiled, None
+            generation = _GENERATION[0]
             compiled, output = self._load_or_compile(store, key, args, kwargs, dynamic)
-            self._loaded[key] = compiled
+            if generation == _GENERATION[0]:
+                self._loaded[key] = compiled
             return compiled, output
 
     def _key(self, args: tuple, kwargs: dict) -> tuple[Any, tuple[tuple, dict]]:
@@ -312,11 +325,21 @@ def clear_programs() -> None:
     from the :func:`program_store`."""
     import jax
 
+    _GENERATION[0] += 1  # a program being made ready meanwhile is not kept (_Program._ready)
     for program in list(_PROGRAMS):
         program._loaded.clear()
         program._first_calls.clear()
         program._warmed.clear()
     jax.clear_caches()
+
+
+def tracing_context() -> Any:
+    """The calling thread's JAX configuration that tracing depends on (part of every
+    program's key, as jax.jit keys it): a thread that warms programs for another compares
+    theirs (``runner._compiled_ahead``)."""
+    from jax._src.config import trace_context
+
+    return trace_context()
 
 
 _devices: list[frozenset] = []

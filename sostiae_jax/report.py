@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -25,7 +27,7 @@ from .result import BatchResult, RobustResult, Status, TuneResult
 from .search import SearchOutcome
 from .stability import lanes_poles, loop_batch, stability_margin
 
-__all__ = ["report_chunk", "warm_report", "criterion_value", "LIMIT_TOLERANCE"]
+__all__ = ["report_chunk", "report_warm_ups", "criterion_value", "LIMIT_TOLERANCE"]
 
 #: A result whose Ms, Mt, peak |u| or high-frequency gain exceeds its limit by more than this
 #: fraction gets the matching ``*_limit_exceeded`` status.
@@ -253,11 +255,14 @@ def _group_runs(group: Group, gains: np.ndarray):
     return np.asarray(y), np.asarray(u), np.asarray(y_load)
 
 
-def warm_report(chunk: Chunk) -> None:
-    """Make ready the programs of :func:`report_chunk` (the responses every result reports;
-    see :meth:`sostiae_jax._setup._Program.warm`)."""
-    for group in chunk.groups:
-        simulate_runs.warm(*_runs_arguments(group, np.zeros((len(group.slots), 3))))
+def report_warm_ups(chunk: Chunk) -> list[Callable[[], None]]:
+    """The warm-ups of :func:`report_chunk`'s programs (the responses every result reports; a
+    step per group; see :meth:`sostiae_jax._setup._Program.warm`)."""
+    return [partial(_warm_runs, group) for group in chunk.groups]
+
+
+def _warm_runs(group: Group) -> None:
+    simulate_runs.warm(*_runs_arguments(group, np.zeros((len(group.slots), 3))))
 
 
 def _robust_status(results: list[TuneResult]) -> Status:

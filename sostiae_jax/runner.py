@@ -57,12 +57,12 @@ from contextlib import contextmanager
 from functools import partial
 from typing import Any
 
-from ._setup import relieve_map_pressure
+from ._setup import relieve_map_pressure, tracing_context
 from .batching import Chunk, Prepared, Problem, make_chunk, plan_chunks, prepare
 from .case import Case, TuneOptions
 from .interrupt import check, deferred_sigint, requested
-from .report import report_chunk, warm_report
-from .search import search_chunk, warm_later_stages
+from .report import report_chunk, report_warm_ups
+from .search import later_warm_ups, search_chunk
 
 __all__ = ["tune_problems", "run_chunk", "OnChunk", "RESTARTS", "THREADS", "COMPILE_AHEAD"]
 
@@ -94,37 +94,47 @@ def run_chunk(items: Sequence[Prepared], options: TuneOptions) -> list[Any]:
 COMPILE_AHEAD = True
 
 
-def _warm_ahead(chunk: Chunk, options: TuneOptions) -> None:
-    """The programs of ``chunk``'s ranking and polish on the reporting grid, then of its report,
-    made ready in the order the chunk needs them; stops at a Ctrl-C, and leaves any error to
-    the stage's own call (which raises it)."""
-    for step in (partial(warm_later_stages, chunk, options), partial(warm_report, chunk)):
-        if requested():
-            return
-        try:
+def _warm_ahead(chunk: Chunk, options: TuneOptions, context: Any, stopped: threading.Event) -> None:
+    """Make ready the programs of ``chunk``'s ranking and polish on the reporting grid, then of
+    its report, one at a time in the order the chunk needs them
+    (:meth:`sostiae_jax._setup._Program.warm`). Stops when the chunk's block ends
+    (``stopped``) or at a Ctrl-C, and leaves any error to the stage's own call (which
+    compiles and raises it). Does nothing when this thread's JAX configuration is not the
+    caller's (``context``, set in the caller's thread): its programs would be others."""
+    if tracing_context() != context:
+        return
+    try:
+        for step in later_warm_ups(chunk, options) + report_warm_ups(chunk):
+            if stopped.is_set() or requested():
+                return
             step()
-        except Exception as error:  # noqa: BLE001 (the call itself compiles and raises)
-            _log.debug("compiling ahead failed: %s", error)
-            return
+    except Exception as error:  # noqa: BLE001 (the call itself compiles and raises)
+        _log.debug("compiling ahead failed: %s", error)
 
 
 @contextmanager
 def _compiled_ahead(chunk: Chunk, options: TuneOptions) -> Iterator[None]:
     """Within the block (a chunk's search and report), :func:`_warm_ahead` runs on a thread
-    of the package's own, joined when the block ends: a cold process traces, lowers and
-    compiles the reporting grid's programs while the search grid's run, and a stage that
-    meets its program still compiling waits for it (:meth:`sostiae_jax._setup._Program.warm`).
-    Once the programs are ready (a second call), the thread only looks them up."""
+    of the package's own, stopped and joined when the block ends (after the program it is
+    making ready, if any): a cold process traces, lowers and compiles the reporting grid's
+    programs while the search grid's run, and a stage that meets its program still compiling
+    waits for it (:meth:`sostiae_jax._setup._Program.warm`). Once the programs are ready (a
+    second call), the thread only looks them up."""
     if not COMPILE_AHEAD:
         yield
         return
+    stopped = threading.Event()
     thread = threading.Thread(
-        target=_warm_ahead, args=(chunk, options), name="sostiae-jax-ahead", daemon=True
+        target=_warm_ahead,
+        args=(chunk, options, tracing_context(), stopped),
+        name="sostiae-jax-ahead",
+        daemon=True,
     )
     thread.start()
     try:
         yield
     finally:
+        stopped.set()
         thread.join()
 
 

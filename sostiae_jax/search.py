@@ -52,7 +52,7 @@ __all__ = [
     "pack_tiles",
     "stable_candidates",
     "search_chunk",
-    "warm_later_stages",
+    "later_warm_ups",
 ]
 
 #: Relative gain below which a polish iteration counts as no progress, and how many such
@@ -358,17 +358,30 @@ def refine(
     return flat.reshape(theta.shape), f.reshape(points, chunk.size), evaluations
 
 
-def warm_later_stages(chunk: Chunk, options: TuneOptions) -> None:
-    """Make ready the programs of the search's stages on the reporting grid (the ranking of
-    the refined points and the polish; see :meth:`_setup._Program.warm`), so that, run on
-    another thread while the search grid's stages run, their compiles overlap that work."""
+def later_warm_ups(chunk: Chunk, options: TuneOptions) -> list[Callable[[], None]]:
+    """The warm-ups of the search's stages on the reporting grid (see
+    :meth:`sostiae_jax._setup._Program.warm`), in the order the search needs them: the
+    ranking's objective (a step per group), then the polish's evaluations. Run on another
+    thread while the search grid's stages run, their compiles overlap that work
+    (``runner.COMPILE_AHEAD``). None for ``method="optax"``."""
     if options.method != "gauss-newton":
-        return
-    points = min(options.refine, options.starts)
-    for batch, blocks in _objective_blocks(chunk, "report", np.zeros((points, chunk.size, 3))):
-        objective.warm(batch.arrays, _put(blocks[0]), batch.spec)
+        return []
+    theta = np.zeros((min(options.refine, options.starts), chunk.size, 3))
+    steps: list[Callable[[], None]] = [
+        partial(_warm_objective, batch, blocks[0])
+        for batch, blocks in _objective_blocks(chunk, "report", theta)
+    ]
     if options.polish_iterations > 0:
-        _Refinement(chunk, "report", 1).warm()
+        steps.append(partial(_warm_refinement, chunk, "report", 1))
+    return steps
+
+
+def _warm_objective(batch, theta: np.ndarray) -> None:
+    objective.warm(batch.arrays, _put(theta), batch.spec)
+
+
+def _warm_refinement(chunk: Chunk, role: str, points: int) -> None:
+    _Refinement(chunk, role, points).warm()
 
 
 def _loops(group: Group):

@@ -14,6 +14,7 @@ import threading
 import time
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from functools import partial
 
 import numpy as np
 import pytest
@@ -309,24 +310,25 @@ def test_compiling_ahead_changes_no_result(serial, monkeypatch):
     assert_identical(sj.tune_cases(CASES, OPTIONS, threads=1), serial)
 
 
+def _recording_warm_ups(monkeypatch, seen: list) -> None:
+    """Replace the runner's warm-up steps by two per chunk that record (thread, step, chunk)."""
+
+    def steps(name):
+        def record(chunk):
+            seen.append((threading.current_thread().name, name, chunk.size))
+
+        return lambda chunk, *options: [partial(record, chunk)]
+
+    monkeypatch.setattr(runner, "later_warm_ups", steps("search"))
+    monkeypatch.setattr(runner, "report_warm_ups", steps("report"))
+
+
 def test_a_chunk_warms_its_later_programs_on_a_thread_of_its_own(monkeypatch):
     # the reporting grid's programs, then the report's, on a thread joined with the chunk
-    seen = []
-
-    def stages(chunk, options):
-        seen.append(("stages", threading.current_thread().name, chunk.size, options))
-
-    def report(chunk):
-        seen.append(("report", threading.current_thread().name, chunk.size, None))
-
-    monkeypatch.setattr(runner, "warm_later_stages", stages)
-    monkeypatch.setattr(runner, "warm_report", report)
+    seen: list = []
+    _recording_warm_ups(monkeypatch, seen)
     sj.tune_cases(CASES, OPTIONS, threads=1)
-    assert seen == [
-        (step, "sostiae-jax-ahead", 2, options)
-        for _ in CHUNKS
-        for step, options in (("stages", OPTIONS), ("report", None))
-    ]
+    assert seen == [("sostiae-jax-ahead", step, 2) for _ in CHUNKS for step in ("search", "report")]
     assert not [t for t in threading.enumerate() if t.name == "sostiae-jax-ahead"]
     seen.clear()
     monkeypatch.setattr(runner, "COMPILE_AHEAD", False)
@@ -334,21 +336,41 @@ def test_a_chunk_warms_its_later_programs_on_a_thread_of_its_own(monkeypatch):
     assert seen == []
 
 
-def test_compiling_ahead_leaves_errors_to_the_stages_and_stops_at_ctrl_c(serial, monkeypatch):
-    from sostiae_jax import interrupt
-
+def test_compiling_ahead_leaves_errors_to_the_stages(serial, monkeypatch):
     def failing(chunk, options):
-        raise RuntimeError("a warm-up that fails")
+        return [lambda: 1 / 0]
 
-    reported = []
-    monkeypatch.setattr(runner, "warm_later_stages", failing)
-    monkeypatch.setattr(runner, "warm_report", reported.append)
+    seen: list = []
+    _recording_warm_ups(monkeypatch, seen)
+    monkeypatch.setattr(runner, "later_warm_ups", failing)
     assert_identical(sj.tune_cases(CASES, OPTIONS, threads=1), serial)
-    assert reported == []  # nothing more is warmed after an error
-    monkeypatch.setattr(runner, "warm_later_stages", lambda chunk, options: reported.append(1))
-    interrupt.request()
+    assert seen == []  # nothing more is warmed after an error
+
+
+def test_compiling_ahead_stops_with_its_chunk_at_ctrl_c_and_on_another_configuration(monkeypatch):
+    import jax
+
+    from sostiae_jax import interrupt
+    from sostiae_jax._setup import tracing_context
+
+    ran = []
+    steps = [lambda: ran.append(1)] * 2
+    monkeypatch.setattr(runner, "later_warm_ups", lambda chunk, options: steps)
+    monkeypatch.setattr(runner, "report_warm_ups", lambda chunk: [])
+    stopped = threading.Event()
+    runner._warm_ahead(None, OPTIONS, tracing_context(), stopped)
+    assert ran == [1, 1]
+    stopped.set()  # the chunk's block has ended: nothing more is warmed
+    runner._warm_ahead(None, OPTIONS, tracing_context(), stopped)
+    assert ran == [1, 1]
+    interrupt.request()  # Ctrl-C: nothing more is warmed
     try:
-        runner._warm_ahead(None, OPTIONS)  # a stop asked for: nothing is warmed
+        runner._warm_ahead(None, OPTIONS, tracing_context(), threading.Event())
     finally:
         interrupt._EVENT.clear()
-    assert reported == []
+    assert ran == [1, 1]
+    # a caller under another JAX configuration (thread-local) would call other programs
+    with jax.numpy_rank_promotion("raise"):
+        context = tracing_context()
+    runner._warm_ahead(None, OPTIONS, context, threading.Event())
+    assert ran == [1, 1]

@@ -244,8 +244,10 @@ def test_warming_the_later_stages_readies_the_programs_they_call(monkeypatch, la
     real_warm, real_call = _setup._Program.warm, _setup._Program.__call__
 
     def warm(self, *args, **kwargs):
-        warmed.append((self._name, self._key(args, kwargs)[0]))
-        return real_warm(self, *args, **kwargs)
+        key = self._key(args, kwargs)[0]
+        warmed.append((self._name, key))
+        real_warm(self, *args, **kwargs)
+        assert key in self._loaded or key in self._warmed  # ready for the stage's call
 
     def call(self, *args, **kwargs):
         try:
@@ -272,8 +274,8 @@ def test_warming_the_later_stages_readies_the_programs_they_call(monkeypatch, la
         problems = [Problem((sj.make_case(plant, 2.5, 1.0),)) for plant in plants]
         options = sj.TuneOptions()
     chunk = make_chunk([prepare(problem, options) for problem in problems], options.chunk_size)
-    search_module.warm_later_stages(chunk, options)
-    report.warm_report(chunk)
+    for step in search_module.later_warm_ups(chunk, options) + report.report_warm_ups(chunk):
+        step()
     ahead = set(warmed)
     assert {name.rsplit(".", 1)[1] for name, _ in ahead} == {
         "objective",
@@ -286,10 +288,10 @@ def test_warming_the_later_stages_readies_the_programs_they_call(monkeypatch, la
     report.report_chunk(chunk, search_module.search_chunk(chunk, options), options)
     assert ahead <= set(called)
     # the reporting grid's programs are all warmed: those the search calls and the report's
-    spec = chunk.groups[0].report.spec
+    specs = [group.report.spec for group in chunk.groups]
     reporting = {
         (name, key)
         for name, key in set(called)
-        if any(value == spec for _, value in key[2]) or name.endswith("simulate_runs")
+        if any(value in specs for _, value in key[2]) or name.endswith("simulate_runs")
     }
     assert reporting <= ahead and searched - reporting  # (and the search grid's are not)

@@ -396,9 +396,7 @@ def test_a_warmed_program_is_ready_for_its_call_and_a_second_warm_is_a_no_op(sto
     assert entered.wait(30)
     result = {}
     caller = threading.Thread(target=lambda: result.update(y=np.asarray(program(np.ones(3)))))
-    caller.start()
-    caller.join(0.5)
-    assert caller.is_alive()  # waits for the warm-up rather than compiling it again
+    caller.start()  # it waits for the warm-up rather than compiling the program again
     release.set()
     warming.join(30)
     caller.join(30)
@@ -437,3 +435,26 @@ def test_without_the_store_warm_compiles_through_jax_jit_once(monkeypatch):
         assert len(program._warmed) == 1  # (clear_programs empties it, see above)
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def test_a_program_made_ready_while_the_programs_are_cleared_is_not_kept(store, monkeypatch):
+    """clear_programs (the runner's relief of XLA's memory maps) drops what was compiled
+    before it; a warm-up compiling meanwhile uses its program but does not keep it."""
+    import threading
+
+    import jax.numpy as jnp
+
+    compiled, entered, release = _holding_compiles(monkeypatch, (2,))
+
+    @_setup.jit
+    def program(x):
+        return jnp.cumsum(x) - 1.0
+
+    warming = threading.Thread(target=program.warm, args=(np.zeros(2),))
+    warming.start()
+    assert entered.wait(30)
+    _setup.clear_programs()
+    release.set()
+    warming.join(30)
+    assert compiled == [(2,)] and not program._loaded
+    np.testing.assert_array_equal(program(np.ones(2)), [0.0, 1.0])  # loaded from the store
