@@ -18,9 +18,11 @@ grid length before cutting chunks, so that short grids are not padded to the lon
 from __future__ import annotations
 
 import math
+import threading
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import jax
@@ -426,13 +428,29 @@ def _grid_batch(members: list[Member], scales: np.ndarray, role: str, key: tuple
 
 @dataclass
 class Group:
-    """The lanes of one simulator in a chunk: ``slots[l] = (problem, member)`` per lane."""
+    """The lanes of one simulator in a chunk: ``slots[l] = (problem, member)`` per lane.
+
+    The reporting grid's batch is built when it is first asked for (``build_report``, once,
+    whichever thread asks first): the runner's thread that compiles a chunk's later programs
+    ahead asks for it first, so that it is built while the search grid's stages run
+    (``runner.COMPILE_AHEAD``)."""
 
     slots: list[tuple[int, int]]
     search: GridBatch
-    report: GridBatch
+    build_report: Callable[[], GridBatch] = field(repr=False)
     members: list[Member]
     loops: Any = None  # the host arrays of the eigenvalue check, built when first needed
+    _report: GridBatch | None = field(default=None, init=False, repr=False)
+    _building: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
+
+    @property
+    def report(self) -> GridBatch:
+        """The lanes on the reporting grid (built on first use)."""
+        if self._report is None:
+            with self._building:
+                if self._report is None:
+                    self._report = self.build_report()
+        return self._report
 
     def batch(self, role: str) -> GridBatch:
         return self.search if role == "search" else self.report
@@ -508,7 +526,7 @@ def make_chunk(items: list[Prepared], chunk_size: int) -> Chunk:
             Group(
                 slots=slots,
                 search=_grid_batch(members, scales, "search", key),
-                report=_grid_batch(members, scales, "report", key),
+                build_report=partial(_grid_batch, members, scales, "report", key),
                 members=members,
             )
         )

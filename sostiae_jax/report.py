@@ -20,7 +20,7 @@ import numpy as np
 
 from .batching import Chunk, Group, Member, _put
 from .case import TuneOptions
-from .controller import frequency_response, high_frequency_gain, law_for
+from .controller import ControllerLaw, frequency_response, high_frequency_gain
 from .interrupt import check
 from .objective import simulate_runs
 from .result import BatchResult, RobustResult, Status, TuneResult
@@ -51,30 +51,25 @@ def criterion_value(criterion: str, t: np.ndarray, error: np.ndarray):
 _INTEGRALS = ("criterion", "iae", "load_iae", "load_peak", "peak", "variation")
 
 
-def _law(case, gains: np.ndarray):
-    """The controller law of ``case`` at ``gains``."""
-    return law_for(
-        gains,
-        case.structure,
-        case.tf,
-        case.sample_time,
-        case.setpoint_weight,
-        case.derivative_weight,
-    )
-
-
-def _final_value(case, law) -> float:
-    """The closed loop's DC gain from the setpoint, ``G F / (1 + G C)`` at ``s -> 0``."""
-    omega = 1e-9 / case.ts
-    if case.sample_time:
-        point = np.exp(1j * omega * case.sample_time)
-        plant = case.plant.sampled_frequency_response(case.sample_time, np.array([omega]))[0]
-    else:
-        point = 1j * omega
-        plant = case.plant.frequency_response(np.array([omega]))[0]
-    c, f = frequency_response(law, np.array([point]))
-    value = complex(plant * f[0] / (1.0 + plant * c[0]))
-    return float(value.real) if math.isfinite(value.real) else 1.0
+def _final_values(cases: list, laws: ControllerLaw) -> np.ndarray:
+    """Each lane's closed-loop DC gain from the setpoint, ``G F / (1 + G C)`` at ``s -> 0``
+    (1 where that is not finite), for the lanes' batched ``laws``."""
+    omega = np.array([1e-9 / case.ts for case in cases])
+    points = np.empty(len(cases), dtype=complex)
+    plant = np.empty(len(cases), dtype=complex)
+    for lane, case in enumerate(cases):
+        if case.sample_time:
+            points[lane] = np.exp(1j * omega[lane] * case.sample_time)
+            plant[lane] = case.plant.sampled_frequency_response(
+                case.sample_time, omega[lane : lane + 1]
+            )[0]
+        else:
+            points[lane] = 1j * omega[lane]
+            plant[lane] = case.plant.frequency_response(omega[lane : lane + 1])[0]
+    c, f = frequency_response(laws, points[:, None])
+    with np.errstate(all="ignore"):
+        value = (plant * f[:, 0] / (1.0 + plant * c[:, 0])).real
+    return np.where(np.isfinite(value), value, 1.0)
 
 
 class _Figures:
@@ -89,12 +84,14 @@ class _Figures:
         runs,
         target: np.ndarray,
     ):
-        from .margins import margins_of_cases
+        from .frequency import loop_of_cases
+        from .margins import margins
         from .nyquist import nyquist_of_cases
         from .stepinfo import StepInfo, step_info
 
         cases = [m.case for m in members]
-        self.margins = margins_of_cases(cases, gains)
+        loop = loop_of_cases(cases, gains)
+        self.margins = margins(loop, np.array([case.ts for case in cases], dtype=np.float64))
         self.stable = stable.copy()
         delayed = [i for i, c in enumerate(cases) if c.plant.delay > 0.0 and not c.sample_time]
         if delayed:
@@ -102,9 +99,10 @@ class _Figures:
             for k, i in enumerate(delayed):  # decide on the exact delay where it is conclusive
                 if nyquist.conclusive[k]:
                     self.stable[i] = bool(nyquist.stable[k])
-        #: each lane's law at its gains (Kd = 0 for PI), for the final value and the noise gain
-        self.laws = [_law(c, g) for c, g in zip(cases, gains, strict=True)]
-        finals = np.array([_final_value(c, law) for c, law in zip(cases, self.laws, strict=True)])
+        #: the lanes' laws at their gains (batched; Kd = 0 for PI), for the final values and
+        #: the noise gains
+        self.laws = loop.law
+        finals = _final_values(cases, self.laws)
         # the step figures of the lanes of each grid together, on that grid's own samples (a
         # batch's responses are padded to its longest grid)
         lanes_of: dict = {}
@@ -166,7 +164,7 @@ def _member_result(
     gains = np.array([kp, ki, kd])
     stable = bool(figures.stable[lane])
     robust = figures.margin(lane)
-    law = figures.laws[lane]
+    law = ControllerLaw(*(np.asarray(field)[lane] for field in figures.laws))
     noise_gain = float(high_frequency_gain(law, bool(case.sample_time)))
     integral = {name: float(values[lane]) for name, values in figures.integrals.items()}
     load_iae = integral["load_iae"]

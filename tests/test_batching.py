@@ -4,11 +4,14 @@ lane's result does not depend on the batch it is tuned in.
 Everything but the last test is host-side (arrays are built, nothing is compiled)."""
 
 import math
+import threading
+import time
 
 import numpy as np
 import pytest
 
 import sostiae_jax as sj
+from sostiae_jax import batching
 from sostiae_jax.batching import (
     DEFAULT_UPPER_THETA,
     Problem,
@@ -221,3 +224,35 @@ def test_batch_sizes_are_powers_of_two_to_8_multiples_of_8_to_64_then_of_32(coun
     from sostiae_jax.batching import _batch_size
 
     assert _batch_size(count) == size
+
+
+def test_the_reporting_batch_is_built_once_when_first_asked_for(monkeypatch):
+    # make_chunk builds the search grid's batch; the reporting grid's is built by the first
+    # thread that asks (the runner's compile-ahead thread), once, whoever else asks meanwhile
+    built = []
+    original = batching._grid_batch
+
+    def slow(members, scales, role, key):
+        built.append(role)
+        if role == "report":
+            time.sleep(0.2)  # so that the second thread asks while the first builds
+        return original(members, scales, role, key)
+
+    monkeypatch.setattr(batching, "_grid_batch", slow)
+    cases = [_case(), _case(ts=4.0)]
+    chunk = make_chunk(_prepared(*cases), 8)
+    assert built == ["search"]
+    group = chunk.groups[0]
+    seen = []
+    threads = [threading.Thread(target=lambda: seen.append(group.report)) for _ in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert built == ["search", "report"]
+    assert seen[0] is seen[1] is group.batch("report") is group.report
+    target = np.asarray(group.report.arrays.target)
+    for lane, member in enumerate(group.members[: len(cases)]):
+        count = member.report.n_steps + 1
+        np.testing.assert_array_equal(target[lane, :count], target_on(member.case, member.report))
+        assert not np.any(target[lane, count:])

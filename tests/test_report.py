@@ -520,3 +520,43 @@ def test_poles_agree_with_python_control(family):
     for result in results[:10]:
         poles = np.sort_complex(control.poles(result.loop()))
         np.testing.assert_allclose(np.sort_complex(result.poles), poles, rtol=1e-6, atol=1e-8)
+
+
+def test_final_values_are_python_controls_dc_gains_lane_by_lane():
+    # the step figures' final value, G F/(1 + G C) at s -> 0, for the lanes of a chunk at once:
+    # integral action (1), none (a P or PD loop), 2-DOF weights, an integrating plant, sampled
+    from sostiae_jax.frequency import loop_of_cases
+    from sostiae_jax.report import _final_values
+
+    rows = [  # plant, structure, gains, tf, b, c, sample time
+        ("1/(s+1)^3", "PID", (2.0, 1.0, 0.5), None, 1.0, 1.0, None),
+        ("1/(s+1)^3", "PID", (2.0, 0.0, 0.5), None, 1.0, 1.0, None),
+        ("2/(3*s+1)", "PIDF", (1.5, 0.0, 0.3), 0.1, 0.5, 0.0, None),
+        ("1/(s*(s+1))", "PI", (0.8, 0.0, 0.0), None, 1.0, 1.0, None),
+        ("1/(s+1)^2", "PI", (1.2, 0.0, 0.0), None, 1.0, 1.0, TS / 20),
+        ("1/(s+1)^2", "PIDF", (1.2, 0.7, 0.2), 0.1, 1.0, 1.0, TS / 20),
+    ]
+    cases = [
+        sj.make_case(
+            plant,
+            TS,
+            PO,
+            structure,
+            tf=tf,
+            setpoint_weight=b,
+            derivative_weight=c,
+            sample_time=h,
+        )
+        for plant, structure, _, tf, b, c, h in rows
+    ]
+    gains = np.array([row[2] for row in rows])
+    got = _final_values(cases, loop_of_cases(cases, gains).law)
+    for value, case, (_, structure, lane_gains, tf, b, c, h) in zip(got, cases, rows, strict=True):
+        num, den = case.plant.num, case.plant.den
+        if h:
+            plant = control.c2d(control.tf(num, den), h, "zoh")
+            loop = control.feedback(plant * sampled_controller(*lane_gains, structure, tf, h), 1)
+        else:
+            loop = closed_loops(num, den, lane_gains, structure, tf or 0.0, b, c)[0]
+        assert value == pytest.approx(float(np.real(control.dcgain(loop))), rel=1e-7)
+    assert got[0] == pytest.approx(1.0) and got[1] != pytest.approx(1.0)

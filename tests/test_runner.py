@@ -336,6 +336,27 @@ def test_a_chunk_warms_its_later_programs_on_a_thread_of_its_own(monkeypatch):
     assert seen == []
 
 
+def test_a_chunks_reporting_batch_is_built_ahead_while_the_search_runs(monkeypatch):
+    # the compile-ahead thread builds it (it needs it first), else the search when it ranks
+    from sostiae_jax import batching
+
+    built = []
+    original = batching._grid_batch
+
+    def recording(members, scales, role, key):
+        built.append((role, threading.current_thread().name))
+        return original(members, scales, role, key)
+
+    monkeypatch.setattr(batching, "_grid_batch", recording)
+    sj.tune_cases(CASES, OPTIONS, threads=1)
+    caller = threading.current_thread().name
+    assert built == [("search", caller), ("report", "sostiae-jax-ahead")] * len(CHUNKS)
+    built.clear()
+    monkeypatch.setattr(runner, "COMPILE_AHEAD", False)
+    sj.tune_cases(CASES, OPTIONS, threads=1)
+    assert built == [("search", caller), ("report", caller)] * len(CHUNKS)
+
+
 def test_compiling_ahead_leaves_errors_to_the_stages(serial, monkeypatch):
     def failing(chunk, options):
         return [lambda: 1 / 0]
