@@ -12,11 +12,13 @@ For each set, in one run of this script:
 
 * **whole process**: ``python -m sostiae_jax tune-batch cases.csv -o out.csv`` timed from the
   outside (interpreter start, imports, compiles and the CSV included), first with an empty
-  persistent compile cache (cold), then twice more with the cache it left (warm);
+  persistent compile cache (cold: ``--cold-runs`` processes, each with an empty cache of its
+  own, the median reported), then twice more with the cache the first left (warm, the faster
+  reported);
 * **in one process** (a fresh one, no persistent cache): the first ``tune_cases`` call
-  (compiles included) and the second (warm), with where the second call's time goes
-  (prepare, make_chunk, the screen, refine and polish Gauss-Newton loops, the other objective
-  evaluations, report);
+  (compiles included) and ``--calls`` more (warm, the median reported), with where those calls'
+  time goes on average (prepare, make_chunk, the screen, refine and polish Gauss-Newton loops,
+  the other objective evaluations, report);
 * **the baseline**, one case after another in this process: set (a) on 24 cases stratified
   over plants and Ts (each plant x each Ts, one PO drawn per cell from a seeded generator,
   since the port's time per case grows about 6x with Ts); set (b) on all 38 cases;
@@ -185,8 +187,9 @@ def _profiled():
     return spent
 
 
-def in_process(name: str) -> dict:
-    """First and second ``tune_cases`` call in this (fresh) process, and the profile."""
+def in_process(name: str, calls: int = 3) -> dict:
+    """First ``tune_cases`` call in this (fresh) process, then ``calls`` more (warm), with the
+    warm calls' mean profile."""
     os.environ["SOSTIAE_JAX_CACHE_DIR"] = ""
     t0 = time.perf_counter()
     import sostiae_jax as sj
@@ -197,14 +200,17 @@ def in_process(name: str) -> dict:
     sj.tune_cases(cases)
     first = time.perf_counter() - t0
     spent = _profiled()
-    t0 = time.perf_counter()
-    results = sj.tune_cases(cases)
-    second = time.perf_counter() - t0
+    warm = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        results = sj.tune_cases(cases)
+        warm.append(time.perf_counter() - t0)
     return {
         "import_seconds": imported,
         "first_call_seconds": first,
-        "second_call_seconds": second,
-        "profile_second_call": spent,
+        "second_call_seconds": float(np.median(warm)),
+        "warm_call_seconds": warm,
+        "profile_second_call": {key: value / calls for key, value in spent.items()},
         "objective": [r.objective for r in results],
         "stable": [bool(r.stable) for r in results],
     }
@@ -224,19 +230,21 @@ def run_baseline(rows: list[dict], picked: list[int]) -> list[dict]:
     return out
 
 
-def measure(name: str) -> dict:
+def measure(name: str, cold_runs: int = 3, calls: int = 3) -> dict:
     label, make_rows = SETS[name]
     rows = make_rows()
     work = tempfile.mkdtemp(prefix=f"throughput-{name}-")
     path = os.path.join(work, "cases.csv")
     write_csv(rows, path)
-    cache = os.path.join(work, "xla-cache")
-    os.makedirs(cache)
-    cold = whole_process(path, cache)
-    warm = [whole_process(path, cache) for _ in range(2)]
+    caches = [os.path.join(work, f"xla-cache-{k}") for k in range(cold_runs)]
+    cold = []
+    for cache in caches:  # each cold process with an empty cache of its own
+        os.makedirs(cache)
+        cold.append(whole_process(path, cache))
+    warm = [whole_process(path, caches[0]) for _ in range(2)]
     inside = json.loads(
         subprocess.run(
-            [sys.executable, __file__, "--in-process", name],
+            [sys.executable, __file__, "--in-process", name, "--calls", str(calls)],
             capture_output=True,
             text=True,
             check=True,
@@ -253,11 +261,13 @@ def measure(name: str) -> dict:
     lost = sum(1 for b in base if b["stable"] and not inside["stable"][b["index"]])
     n = len(rows)
     seconds = {
-        "process_cold": cold,
+        "process_cold": float(np.median(cold)),
+        "process_cold_runs": cold,
         "process_warm": min(warm),
         "process_warm_runs": warm,
         "first_call": inside["first_call_seconds"],
         "second_call": inside["second_call_seconds"],
+        "second_call_runs": inside["warm_call_seconds"],
     }
     return {
         "set": label,
@@ -271,9 +281,7 @@ def measure(name: str) -> dict:
         "import_seconds": inside["import_seconds"],
         "seconds": seconds,
         "speedup": {
-            key: per_case * n / value
-            for key, value in seconds.items()
-            if key != "process_warm_runs"
+            key: per_case * n / value for key, value in seconds.items() if not key.endswith("_runs")
         },
         "profile_second_call": inside["profile_second_call"],
         "quality_worst_ratio": float(max(ratios)) if ratios else None,
@@ -315,6 +323,17 @@ def _print(report: dict) -> None:
             f"{s['quality_worst_ratio']:.5f} |"
         )
     for s in report["sets"]:
+        sec = s["seconds"]
+        runs = ", ".join(
+            f"{label} " + " / ".join(f"{v:.2f}" for v in sec[key])
+            for label, key in (
+                ("cold processes", "process_cold_runs"),
+                ("warm processes", "process_warm_runs"),
+                ("warm calls", "second_call_runs"),
+            )
+        )
+        print(f"\nset {s['set']}, every run (s): {runs}")
+    for s in report["sets"]:
         print(f"\nsecond call of set {s['set']}, seconds (nested: search includes the loops):")
         for key, value in sorted(s["profile_second_call"].items(), key=lambda kv: -kv[1]):
             print(f"  {key:28s} {value:7.3f}")
@@ -327,16 +346,32 @@ def _print(report: dict) -> None:
             )
 
 
+def _processor() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as stream:
+            for line in stream:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sets", nargs="*", default=["a", "b"], choices=sorted(SETS))
     parser.add_argument("--sizes", type=int, nargs="*", default=[4096, 16384])
     parser.add_argument("--json", default="benchmarks/throughput.json")
+    parser.add_argument(
+        "--cold-runs", type=int, default=3, help="cold processes per set (median; default 3)"
+    )
+    parser.add_argument("--calls", type=int, default=3, help="warm calls (median; default 3)")
     parser.add_argument("--in-process", choices=sorted(SETS), help=argparse.SUPPRESS)
     parser.add_argument("--scaling-one", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.in_process:
-        print(json.dumps(in_process(args.in_process)))
+        print(json.dumps(in_process(args.in_process, args.calls)))
         return
     if args.scaling_one:
         print(json.dumps(scaling_one(args.scaling_one)))
@@ -344,10 +379,10 @@ def main() -> None:
     import jax
 
     report = {
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or ''}",
-        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {_processor()}",
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "jax": jax.__version__,
-        "sets": [measure(name) for name in args.sets],
+        "sets": [measure(name, args.cold_runs, args.calls) for name in args.sets],
         "scaling": [],
     }
     for size in args.sizes:
