@@ -33,19 +33,24 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 def record(cases) -> list[tuple[np.ndarray, ...]]:
     """One ``tune_cases`` call on ``cases`` (chunks one after another). Per chunk, its first
-    refinement on the search grid: the objective per evaluation and lane ``(evaluations,
-    points, problems)`` (a frozen lane keeps its last value), whether each lane was evaluated
-    (same shape), the candidate each problem picked (``(problems,)``, -1 where the pick was
-    none of them) and the refined candidates' objectives on the reporting grid, by which they
-    were ranked (``(problems, points)``)."""
+    refinement on the search grid: each lane's objective at its iterate after every
+    evaluation ``(evaluations, points, problems)`` (a trial counts only where the solver
+    keeps it: finite and lower), whether each lane was evaluated (same shape), the candidate
+    each problem picked (``(problems,)``, -1 where the pick was none of them), and the
+    refined candidates' objectives on the reporting grid, by which they were ranked, with
+    ``inf`` where a candidate's loop is unstable or its objective not finite (``(problems,
+    points)``, as :func:`sostiae_jax.search._select` ranks them)."""
     import sostiae_jax as sj
     from sostiae_jax import search
 
-    found: dict[int, list] = {}  # id(chunk) -> [values, active, pick]
+    found: list[list] = []  # [chunk, values, active, pick, ranked] (the chunk kept alive)
     refine, select, solver = search.refine, search._select, search.projected_gauss_newton
 
+    def entry_of(chunk):
+        return next((entry for entry in found if entry[0] is chunk), None)
+
     def recording_refine(chunk, role, theta, iterations, *args, **kwargs):
-        if role != "search" or id(chunk) in found:  # the polish, basin hopping
+        if role != "search" or entry_of(chunk) is not None:  # the polish, basin hopping
             return refine(chunk, role, theta, iterations, *args, **kwargs)
         values: list[np.ndarray] = []
         active: list[np.ndarray] = []
@@ -53,8 +58,13 @@ def record(cases) -> list[tuple[np.ndarray, ...]]:
         def solve(evaluate, *solver_args, **solver_kwargs):
             def evaluated(flat, lanes):
                 f, step = evaluate(flat, lanes)
-                last = values[-1] if values else np.full(f.shape, np.nan)
-                values.append(np.where(lanes, f, last))
+                if values:  # a trial replaces the iterate only where the solver keeps it
+                    last = values[-1]
+                    with np.errstate(invalid="ignore"):
+                        kept = lanes & np.isfinite(f) & ~(f >= last)
+                    values.append(np.where(kept, f, last))
+                else:  # the starts
+                    values.append(np.where(lanes, f, np.nan))
                 active.append(np.asarray(lanes, dtype=bool).copy())
                 return f, step
 
@@ -68,17 +78,19 @@ def record(cases) -> list[tuple[np.ndarray, ...]]:
         shape = (len(values),) + theta.shape[:2]
         real = len(chunk.items)  # the chunk's padding problems (copies of its first) left out
         values_, active_ = (np.reshape(x, shape)[..., :real] for x in (values, active))
-        found[id(chunk)] = [values_, active_, None]
+        found.append([chunk, values_, active_, None, None])
         return out
 
     def recording_select(chunk, candidates, losses):
         chosen, any_stable, value = select(chunk, candidates, losses)
-        entry = found.get(id(chunk))
-        if entry is not None and entry[2] is None:  # the ranking of the refined candidates
+        entry = entry_of(chunk)
+        if entry is not None and entry[3] is None:  # the ranking of the refined candidates
+            real = entry[1].shape[2]
             match = np.all(candidates == chosen[:, None, :], axis=2)
-            real = entry[0].shape[2]
-            entry[2] = np.where(match.any(axis=1), match.argmax(axis=1), -1)[:real]
-            entry.append(np.asarray(losses)[:real])  # (problems, candidates), reporting grid
+            entry[3] = np.where(match.any(axis=1), match.argmax(axis=1), -1)[:real]
+            stable = search.stable_candidates(chunk, candidates)
+            ranked = np.where(stable & np.isfinite(losses), losses, np.inf)
+            entry[4] = ranked[:real]
         return chosen, any_stable, value
 
     search.refine, search._select = recording_refine, recording_select
@@ -86,7 +98,7 @@ def record(cases) -> list[tuple[np.ndarray, ...]]:
         sj.tune_cases(cases, threads=1)
     finally:
         search.refine, search._select = refine, select
-    return [tuple(entry) for entry in found.values()]
+    return [tuple(entry[1:]) for entry in found]
 
 
 def main() -> None:
@@ -125,15 +137,19 @@ def main() -> None:
                     drop = values[k] > ratio * best[None, :]  # (points, problems)
                 saved += int((active[k + 1 :] & drop[None]).sum())
                 dropped += int(drop.sum())
-                real = np.nonzero(pick >= 0)[0]
+                # the problems whose pick is a stable refined candidate
+                rows = np.arange(pick.size)
+                real = np.nonzero((pick >= 0) & np.isfinite(losses[rows, np.maximum(pick, 0)]))[0]
                 gone = drop[pick[real], real]
                 lost += int(gone.sum())
                 # the ranking among the candidates kept (refined to the end, as now): how much
-                # higher the best of them is than the pick (dropped ones keep their iterate of
-                # iteration k, worse than their final one, and are left out here)
+                # higher the best stable one of them is than the pick (dropped ones keep their
+                # iterate of iteration k, worse than their final one, and are left out here)
+                # (inf where no kept candidate is stable: the search would fall back)
                 kept = np.where(drop.T[real], np.inf, losses[real])
-                regret = np.min(kept, axis=1) / losses[real, pick[real]] - 1.0
-                regret = np.where(gone, regret, 0.0)
+                with np.errstate(invalid="ignore"):
+                    regret = np.min(kept, axis=1) / losses[real, pick[real]] - 1.0
+                regret = np.where(gone, np.nan_to_num(regret, nan=np.inf), 0.0)
                 worse += int((regret > 1e-6).sum())
                 worst = max(worst, float(np.max(regret, initial=0.0)))
             print(f"| {k} | {ratio:g} | {dropped} | {saved} | {lost} | {worse} | {worst:+.1e} |")

@@ -370,6 +370,9 @@ def main() -> None:
     parser.add_argument("--in-process", choices=sorted(SETS), help=argparse.SUPPRESS)
     parser.add_argument("--scaling-one", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    for name in ("cold_runs", "calls"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be at least 1")
     if args.in_process:
         print(json.dumps(in_process(args.in_process, args.calls)))
         return

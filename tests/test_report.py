@@ -535,6 +535,9 @@ def test_final_values_are_python_controls_dc_gains_lane_by_lane():
         ("1/(s*(s+1))", "PI", (0.8, 0.0, 0.0), None, 1.0, 1.0, None),
         ("1/(s+1)^2", "PI", (1.2, 0.0, 0.0), None, 1.0, 1.0, TS / 20),
         ("1/(s+1)^2", "PIDF", (1.2, 0.7, 0.2), 0.1, 1.0, 1.0, TS / 20),
+        ("1/(s+1)^2", "PIDF", (1.2, 0.0, 0.2), 0.1, 0.5, 0.0, TS / 20),
+        ("exp(-0.5*s)/(s+1)^2", "PID", (0.9, 0.0, 0.3), None, 1.0, 1.0, None),  # dead time:
+        ("exp(-0.5*s)/(s+1)^2", "PI", (0.9, 0.0, 0.0), None, 1.0, 1.0, TS / 20),  # no DC effect
     ]
     cases = [
         sj.make_case(
@@ -552,11 +555,22 @@ def test_final_values_are_python_controls_dc_gains_lane_by_lane():
     gains = np.array([row[2] for row in rows])
     got = _final_values(cases, loop_of_cases(cases, gains).law)
     for value, case, (_, structure, lane_gains, tf, b, c, h) in zip(got, cases, rows, strict=True):
-        num, den = case.plant.num, case.plant.den
-        if h:
+        num, den = case.plant.num, case.plant.den  # (without the dead time: the same DC gain)
+        if h and b == c == 1.0:
             plant = control.c2d(control.tf(num, den), h, "zoh")
             loop = control.feedback(plant * sampled_controller(*lane_gains, structure, tf, h), 1)
+            want = control.dcgain(loop)
+        elif h:  # 2-DOF (Ki = 0 here): G F / (1 + G C) from the parts' DC gains
+            kp, ki, kd = lane_gains
+            z = control.tf([1, 0], [1], h)
+            part = b * kp + ki * h * z / (z - 1) + c * kd / (tf + h * z / (z - 1))
+            g0 = control.dcgain(control.c2d(control.tf(num, den), h, "zoh"))
+            c0 = control.dcgain(sampled_controller(*lane_gains, structure, tf, h))
+            want = g0 * control.dcgain(part) / (1.0 + g0 * c0)
         else:
-            loop = closed_loops(num, den, lane_gains, structure, tf or 0.0, b, c)[0]
-        assert value == pytest.approx(float(np.real(control.dcgain(loop))), rel=1e-7)
+            want = control.dcgain(closed_loops(num, den, lane_gains, structure, tf or 0.0, b, c)[0])
+        assert value == pytest.approx(float(np.real(want)), rel=1e-7)
     assert got[0] == pytest.approx(1.0) and got[1] != pytest.approx(1.0)
+    # a lane whose loop gives no finite value (non-finite gains) reports 1, the setpoint
+    lost = _final_values(cases[:2], loop_of_cases(cases[:2], np.array([[np.nan] * 3] * 2)).law)
+    np.testing.assert_array_equal(lost, [1.0, 1.0])

@@ -341,17 +341,28 @@ def test_a_chunks_reporting_batch_is_built_ahead_while_the_search_runs(monkeypat
     from sostiae_jax import batching
 
     built = []
-    original = batching._grid_batch
+    ready = threading.Event()
+    original, search = batching._grid_batch, runner.search_chunk
 
     def recording(members, scales, role, key):
         built.append((role, threading.current_thread().name))
-        return original(members, scales, role, key)
+        batch = original(members, scales, role, key)
+        if role == "report":
+            ready.set()
+        return batch
+
+    def waiting(chunk, options):  # (so that the test does not race the ahead thread)
+        ready.wait(20.0)
+        ready.clear()
+        return search(chunk, options)
 
     monkeypatch.setattr(batching, "_grid_batch", recording)
+    monkeypatch.setattr(runner, "search_chunk", waiting)
     sj.tune_cases(CASES, OPTIONS, threads=1)
     caller = threading.current_thread().name
     assert built == [("search", caller), ("report", "sostiae-jax-ahead")] * len(CHUNKS)
     built.clear()
+    monkeypatch.setattr(runner, "search_chunk", search)
     monkeypatch.setattr(runner, "COMPILE_AHEAD", False)
     sj.tune_cases(CASES, OPTIONS, threads=1)
     assert built == [("search", caller), ("report", caller)] * len(CHUNKS)
