@@ -95,8 +95,9 @@ COMPILE_AHEAD = True
 
 
 def _warm_ahead(chunk: Chunk, options: TuneOptions, context: Any, stopped: threading.Event) -> None:
-    """Make ready the programs of ``chunk``'s ranking and polish on the reporting grid, then of
-    its report, one at a time in the order the chunk needs them
+    """Build ``chunk``'s reporting-grid arrays (:attr:`sostiae_jax.batching.Group.report`),
+    then make ready the programs of its ranking and polish on the reporting grid, then of its
+    report, one at a time in the order the chunk needs them
     (:meth:`sostiae_jax._setup._Program.warm`). Stops when the chunk's block ends
     (``stopped``) or at a Ctrl-C, and leaves any error to the stage's own call (which
     compiles and raises it). Does nothing when this thread's JAX configuration is not the
@@ -104,6 +105,8 @@ def _warm_ahead(chunk: Chunk, options: TuneOptions, context: Any, stopped: threa
     if tracing_context() != context:
         return
     try:
+        for group in chunk.groups:  # built here, while the search grid's stages run
+            group.report  # noqa: B018 (built on first use)
         for step in later_warm_ups(chunk, options) + report_warm_ups(chunk):
             if stopped.is_set() or requested():
                 return

@@ -12,6 +12,7 @@ import os
 import signal
 import threading
 import time
+import types
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from functools import partial
@@ -389,20 +390,21 @@ def test_compiling_ahead_stops_with_its_chunk_at_ctrl_c_and_on_another_configura
     steps = [lambda: ran.append(1)] * 2
     monkeypatch.setattr(runner, "later_warm_ups", lambda chunk, options: steps)
     monkeypatch.setattr(runner, "report_warm_ups", lambda chunk: [])
+    chunk = types.SimpleNamespace(groups=[])  # (no reporting-grid arrays to build)
     stopped = threading.Event()
-    runner._warm_ahead(None, OPTIONS, tracing_context(), stopped)
+    runner._warm_ahead(chunk, OPTIONS, tracing_context(), stopped)
     assert ran == [1, 1]
     stopped.set()  # the chunk's block has ended: nothing more is warmed
-    runner._warm_ahead(None, OPTIONS, tracing_context(), stopped)
+    runner._warm_ahead(chunk, OPTIONS, tracing_context(), stopped)
     assert ran == [1, 1]
     interrupt.request()  # Ctrl-C: nothing more is warmed
     try:
-        runner._warm_ahead(None, OPTIONS, tracing_context(), threading.Event())
+        runner._warm_ahead(chunk, OPTIONS, tracing_context(), threading.Event())
     finally:
         interrupt._EVENT.clear()
     assert ran == [1, 1]
     # a caller under another JAX configuration (thread-local) would call other programs
     with jax.numpy_rank_promotion("raise"):
         context = tracing_context()
-    runner._warm_ahead(None, OPTIONS, context, threading.Event())
+    runner._warm_ahead(chunk, OPTIONS, context, threading.Event())
     assert ran == [1, 1]
