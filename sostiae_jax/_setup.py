@@ -18,9 +18,11 @@ devices (it sets ``--xla_force_host_platform_device_count`` if ``XLA_FLAGS`` doe
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import inspect
 import logging
+import math
 import os
 import pickle
 import platform
@@ -67,10 +69,6 @@ def _clean() -> bool:
     return True
 
 
-class _BrokenCopy(Exception):
-    """A compiled program that does not survive being written and loaded back."""
-
-
 #: Compiler options of a compile meant for the store after JAX's cache (on disk or in memory)
 #: answered the first: an XLA option set to its default (the same code, another cache key).
 STORE_VARIANT: dict[str, Any] = {"xla_cpu_enable_fast_math": False}
@@ -113,6 +111,7 @@ class _Program:
         self._static_positions = frozenset(names.index(n) for n in self._static if n in names)
         self._name = f"{function.__module__}.{function.__qualname__}"
         self._loaded: dict[Any, Any] = {}
+        self._unproven: set[Any] = set()  # keys loaded from the store, not yet run here
         self._first_calls: dict[Any, threading.Lock] = {}  # per key
         self._warmed: set[Any] = set()  # keys warmed without the store (jax.jit holds them)
         _PROGRAMS.add(self)
@@ -131,8 +130,41 @@ class _Program:
             key, dynamic = self._key(args, kwargs)
         except Exception:  # noqa: BLE001 (placed arrays, or bad input: jax.jit says what)
             return self.top(*args, **kwargs)
-        compiled, output = self._ready(store, key, args, kwargs, dynamic)
-        return output if output is not None else compiled(*dynamic[0], **dynamic[1])
+        compiled = self._ready(store, key, args, kwargs)
+        if key in self._unproven:
+            return self._first_run(store, key, compiled, args, kwargs, dynamic)
+        return compiled(*dynamic[0], **dynamic[1])
+
+    def _first_run(
+        self,
+        store: str,
+        key: Any,
+        loaded: Any,
+        args: tuple,
+        kwargs: dict,
+        dynamic: tuple[tuple, dict],
+    ) -> Any:
+        """The first call of a program loaded from the store: one that fails to run (as XLA's
+        incomplete copies do, ``NOT_FOUND`` at run time) is compiled again, replaces the
+        stored one, and runs the call."""
+        import jax
+
+        try:  # (an executable's failure shows when its outputs are ready)
+            output = jax.block_until_ready(loaded(*dynamic[0], **dynamic[1]))
+        except jax.errors.JaxRuntimeError as error:
+            _log.debug("stored program %s does not run: %s", self._name, error)
+            with self._first_calls.setdefault(key, threading.Lock()):
+                if self._loaded.get(key) is loaded:  # (another thread may have replaced it)
+                    del self._loaded[key]
+                    self._unproven.discard(key)
+                    generation = _GENERATION[0]
+                    compiled = self._load_or_compile(store, key, args, kwargs, load=False)
+                    if generation == _GENERATION[0]:
+                        self._loaded[key] = compiled
+                    return compiled(*dynamic[0], **dynamic[1])
+            return self._ready(store, key, args, kwargs)(*dynamic[0], **dynamic[1])
+        self._unproven.discard(key)
+        return output
 
     def warm(self, *args: Any, **kwargs: Any) -> None:
         """Make ready the program of this call (load it from the :func:`program_store`, or
@@ -140,10 +172,9 @@ class _Program:
         caller works on, the compile of a later stage overlaps the work of this one. A no-op
         once the program is ready, and once a stop has been asked for
         (:func:`sostiae_jax.interrupt.request`, Ctrl-C); a later call of the program waits for
-        a warm-up under way instead of compiling it again. Making it ready may run the call
-        once (the store's check of its copy; without the store, jax.jit compiles on a call);
-        the output is dropped. A call that cannot be keyed is left to the call itself; an
-        error while compiling is raised."""
+        a warm-up under way instead of compiling it again. Without the store, making it ready
+        runs the call once (jax.jit compiles on a call); the output is dropped. A call that
+        cannot be keyed is left to the call itself; an error while compiling is raised."""
         import jax
 
         from .interrupt import requested
@@ -151,12 +182,12 @@ class _Program:
         if requested():
             return
         try:
-            key, dynamic = self._key(args, kwargs)
+            key, _ = self._key(args, kwargs)
         except Exception:  # noqa: BLE001 (placed arrays, or bad input: the call says what)
             return
         store = program_store()
         if store is not None:
-            self._ready(store, key, args, kwargs, dynamic)
+            self._ready(store, key, args, kwargs)
             return
         if key in self._warmed:
             return
@@ -167,27 +198,25 @@ class _Program:
                 if generation == _GENERATION[0]:  # not cleared meanwhile (clear_programs)
                     self._warmed.add(key)
 
-    def _ready(
-        self, store: str, key: Any, args: tuple, kwargs: dict, dynamic: tuple[tuple, dict]
-    ) -> tuple[Any, Any]:
-        """``(program, output)``: the compiled program of ``key``, loaded or compiled now
-        (:meth:`_load_or_compile`; ``output``: the call's, if that ran it, else ``None``). A
-        program made ready while :func:`clear_programs` ran is used but not kept."""
+    def _ready(self, store: str, key: Any, args: tuple, kwargs: dict) -> Any:
+        """The compiled program of ``key``, loaded or compiled now
+        (:meth:`_load_or_compile`). A program made ready while :func:`clear_programs` ran is
+        used but not kept."""
         compiled = self._loaded.get(key)
         if compiled is not None:
-            return compiled, None
+            return compiled
         # one thread compiles (or loads) a program; others calling it meanwhile wait for it
         # instead of compiling and storing it again (the runner tunes chunks on threads, and
         # warms the programs of a chunk's later stages on another)
         with self._first_calls.setdefault(key, threading.Lock()):
             compiled = self._loaded.get(key)
             if compiled is not None:
-                return compiled, None
+                return compiled
             generation = _GENERATION[0]
-            compiled, output = self._load_or_compile(store, key, args, kwargs, dynamic)
+            compiled = self._load_or_compile(store, key, args, kwargs)
             if generation == _GENERATION[0]:
                 self._loaded[key] = compiled
-            return compiled, output
+            return compiled
 
     def _key(self, args: tuple, kwargs: dict) -> tuple[Any, tuple[tuple, dict]]:
         """``(key, (dynamic args, dynamic kwargs))``: the key names the compiled program of this
@@ -209,25 +238,35 @@ class _Program:
         return (tree, tuple(types), statics, self._context()), (dynamic_args, dynamic_kwargs)
 
     def _load_or_compile(
-        self, store: str, key: Any, args: tuple, kwargs: dict, dynamic: tuple[tuple, dict]
-    ) -> tuple[Any, Any]:
-        """``(program, output)``: the compiled program of ``key`` from the store (output
-        ``None``), else lowered and compiled as ``jax.jit`` would (through JAX's persistent
-        cache) and stored if it can be (:func:`_store`: then the output of this call)."""
+        self,
+        store: str,
+        key: Any,
+        args: tuple,
+        kwargs: dict,
+        load: bool = True,
+    ) -> Any:
+        """The compiled program of ``key``: from the store (unless not ``load``; its first
+        call is checked, see :meth:`_first_run`), else lowered and compiled as ``jax.jit``
+        would (JAX's persistent cache read, not written: the store keeps it) and stored if it
+        can be (:func:`_store`)."""
         from jax.experimental import serialize_executable
 
         tree, types, statics, context = key
         settings = [type(v).__name__ if " at 0x" in repr(v) else repr(v) for v in context]
         name = repr((self._name, str(tree), [repr(t) for t in types], statics, settings))
         if " at 0x" in name:  # a static argument or a pytree node without a stable repr
-            return self.top.lower(*args, **kwargs).compile(), None
+            return self.top.lower(*args, **kwargs).compile()
         digest = hashlib.sha256(f"{_environment()}|{name}".encode()).hexdigest()
         path = os.path.join(store, f"{digest}.program")
         try:
+            if not load:
+                raise FileNotFoundError(path)
             with open(path, "rb") as file:
                 payload, out_tree, targets = pickle.load(file)
             _prepare_targets(targets)
-            return serialize_executable.deserialize_and_load(payload, tree, out_tree), None
+            loaded = serialize_executable.deserialize_and_load(payload, tree, out_tree)
+            self._unproven.add(key)
+            return loaded
         except FileNotFoundError:
             pass
         except Exception as error:  # noqa: BLE001 (a stale or damaged file: compile again)
@@ -238,12 +277,12 @@ class _Program:
         if not fresh:  # JAX's cache (or its memory) answered: not storable, see _store
             storable, fresh = _compile(lowered, STORE_VARIANT)
             if not fresh:
-                return compiled, None
+                return compiled
         try:
-            return _store(path, storable, lowered, tree, dynamic)
+            _store(path, storable, lowered)
         except Exception as error:  # noqa: BLE001 (not storable: the next process compiles)
             _log.debug("program %s not stored: %s", path, error)
-            return compiled, None
+        return storable
 
     def lower(self, *args: Any, **kwargs: Any) -> Any:
         return self.top.lower(*args, **kwargs)
@@ -273,38 +312,47 @@ def _prepare_targets(targets: list[str]) -> None:
 
 def _compile(lowered: Any, options: dict[str, Any] | None) -> tuple[Any, bool]:
     """``(lowered.compile(options), fresh)``: fresh if XLA compiled it just now, not JAX's
-    persistent cache or its in-memory one (as JAX's monitoring events tell)."""
+    persistent cache or its in-memory one (as JAX's monitoring events tell). JAX's cache is
+    read but not written (:func:`_no_cache_write`): the store keeps the program, and an
+    executable that JAX's cache answers cannot be stored anyway."""
     _compiles.hit = _compiles.backend = False
-    compiled = lowered.compile(compiler_options=options)
+    with _no_cache_write():
+        compiled = lowered.compile(compiler_options=options)
     return compiled, _compiles.backend and not _compiles.hit
 
 
-def _store(path: str, compiled: Any, lowered: Any, tree: Any, dynamic: tuple[tuple, dict]):
-    """Write ``compiled`` to ``path`` and return ``(copy, output)``: the program loaded back
-    from those bytes and its outputs on the call's arguments ``dynamic`` (so that a copy that
-    does not run is never written, at the price of one load).
+def _no_cache_write() -> Any:
+    """A context in which this thread's compiles are not written to JAX's persistent cache
+    (its minimum compile time for an entry set to infinity, for this thread only). Writing
+    took a cold 264-case run 0.2-0.3 s of CPU for programs the store keeps as well
+    (``benchmarks/README.md``). A JAX without that thread-local setting writes as before."""
+    try:
+        from jax._src import config
+
+        return config.persistent_cache_min_compile_time_secs(math.inf)
+    except (ImportError, AttributeError, TypeError):
+        return contextlib.nullcontext()
+
+
+def _store(path: str, compiled: Any, lowered: Any) -> None:
+    """Write ``compiled`` (with the XLA custom calls ``lowered`` makes) to ``path``.
 
     XLA's CPU executables do not always survive the round trip: one that JAX loaded from its
     persistent cache serialises without the code of its kernels (its copy fails with
     ``NOT_FOUND: Function ... not found``, jax 0.10.2). Only programs that XLA has just
-    compiled are offered here (:func:`_compile`); running the copy catches any other."""
-    import jax
+    compiled are offered here (:func:`_compile`); the first call of a loaded program catches
+    any other (:meth:`_Program._first_run`). Loading the copy back here to run it cost a cold
+    264-case run 0.4 s of CPU (``benchmarks/README.md``)."""
     from jax.experimental import serialize_executable
 
     targets = sorted(set(_CUSTOM_CALL.findall(lowered.as_text())))
     _prepare_targets(targets)  # refuses a target that a new process might not have ready
     payload, _, out_tree = serialize_executable.serialize(compiled)
-    copy = serialize_executable.deserialize_and_load(payload, tree, out_tree)
-    try:
-        output = jax.block_until_ready(copy(*dynamic[0], **dynamic[1]))
-    except jax.errors.JaxRuntimeError as error:  # a missing kernel raises here
-        raise _BrokenCopy(str(error).splitlines()[0]) from None
     os.makedirs(os.path.dirname(path), exist_ok=True)
     temporary = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
     with open(temporary, "wb") as file:
         pickle.dump((payload, out_tree, targets), file, pickle.HIGHEST_PROTOCOL)
     os.replace(temporary, path)  # atomic: a reader sees the whole file or none
-    return copy, output
 
 
 _compiles = threading.local()
@@ -328,6 +376,7 @@ def clear_programs() -> None:
     _GENERATION[0] += 1  # a program being made ready meanwhile is not kept (_Program._ready)
     for program in list(_PROGRAMS):
         program._loaded.clear()
+        program._unproven.clear()
         program._first_calls.clear()
         program._warmed.clear()
     jax.clear_caches()
@@ -426,9 +475,11 @@ def program_store() -> str | None:
     ``SOSTIAE_JAX_PROGRAM_STORE=0`` turns it off alone. Like JAX's cache it loads what it
     finds there: keep the directory your own.
 
-    A program is stored only once a copy loaded back from its bytes has run the call
-    (:func:`_store`). After a change to the package every program is compiled once again,
-    also where JAX's cache still has it: an executable loaded from that cache cannot be
+    The first call of a program loaded from the store checks it: one that does not run is
+    compiled again and replaces the stored one (:meth:`_Program._first_run`). The package's
+    compiles go to the store and not to JAX's cache (:func:`_compile`). After a change to the
+    package every program is compiled once again, also where JAX's cache still has it (from
+    an older version of the package): an executable loaded from that cache cannot be
     stored, so the program is compiled anew under :data:`STORE_VARIANT`. Measured by
     ``benchmarks/program_store.py`` (2026-12-15, 2-core Xeon VM, jax 0.10.2): a warm-cache
     ``tune-batch`` of the 264-case grid 7.0-7.5 s without the store, 4.9-5.0 s with it (38

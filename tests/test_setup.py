@@ -197,27 +197,119 @@ def test_a_damaged_stored_program_is_compiled_again_and_replaced(store):
     assert float(program(5.0)) == 15.0  # the rewritten one loads
 
 
-def test_a_copy_that_does_not_run_is_not_stored_and_the_call_still_gets_its_value(
-    store, monkeypatch
-):
-    """The copy loaded back from the bytes runs the call before anything is written; one that
-    fails as XLA's incomplete copies do (NOT_FOUND at run time) leaves the store empty."""
+def test_a_stored_program_that_does_not_run_is_compiled_again_and_replaced(store, monkeypatch):
+    """A process that loads a copy which fails as XLA's incomplete copies do (NOT_FOUND at run
+    time): the first call compiles the program again, stores it anew and gets its value; the
+    compiled program is kept for the next calls, and the rewritten file loads and runs."""
     import jax
     from jax.experimental import serialize_executable
-
-    def broken(*_):
-        def run(*__):
-            raise jax.errors.JaxRuntimeError("NOT_FOUND: Function wrapped_iota not found")
-
-        return run
 
     @_setup.jit
     def program(x):
         return x + 1.0
 
+    assert float(program(1.0)) == 2.0 and len(_stored(store)) == 1
+    real_load, real_store = serialize_executable.deserialize_and_load, _setup._store
+    loads, stores = [], []
+
+    def broken(*_):
+        loads.append(True)
+
+        def run(*__):
+            raise jax.errors.JaxRuntimeError("NOT_FOUND: Function wrapped_iota not found")
+
+        return run
+
+    def counted(*args):
+        stores.append(True)
+        return real_store(*args)
+
     monkeypatch.setattr(serialize_executable, "deserialize_and_load", broken)
-    assert float(program(1.0)) == 2.0 and float(program(4.0)) == 5.0
-    assert _stored(store) == []
+    monkeypatch.setattr(_setup, "_store", counted)
+    program._loaded.clear()  # as a new process
+    assert float(program(4.0)) == 5.0 and loads == [True] and stores == [True]
+    assert float(program(5.0)) == 6.0 and loads == [True] and stores == [True]
+    monkeypatch.setattr(serialize_executable, "deserialize_and_load", real_load)
+    program._loaded.clear()
+    program.top = None  # a lowering would fail: the rewritten file is loaded and runs
+    assert float(program(6.0)) == 7.0 and len(_stored(store)) == 1
+
+
+def test_a_loaded_program_is_checked_by_its_first_call_and_a_lasting_error_is_raised(
+    store, monkeypatch
+):
+    """After a loaded program's first call has run, later calls go straight to it. A first
+    call that fails, and fails again from a fresh compile, raises the error."""
+    import jax
+
+    @_setup.jit
+    def program(x):
+        return x * 2.0
+
+    assert float(program(1.0)) == 2.0
+    program._loaded.clear()
+    assert float(program(2.0)) == 4.0 and not program._unproven  # loaded, then checked
+    program._loaded.clear()
+    attempts = []
+
+    def failing(*_):
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: out of memory")
+
+    def load_or_compile(store, key, args, kwargs, load=True):
+        attempts.append(load)
+        if load:
+            program._unproven.add(key)
+        return failing
+
+    monkeypatch.setattr(program, "_load_or_compile", load_or_compile)
+    with pytest.raises(jax.errors.JaxRuntimeError, match="RESOURCE_EXHAUSTED"):
+        program(3.0)
+    assert attempts == [True, False] and not program._unproven
+
+
+_CACHE_WRITES = """
+import json, os, sys
+import jax
+import jax.numpy as jnp
+from sostiae_jax import _setup
+
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # every entry written
+
+
+def packaged(x):
+    return jnp.sin(x) * 3.0
+
+
+def users(x):
+    return jnp.cos(x) * 5.0
+
+
+_setup.jit(packaged)(jnp.arange(4.0)).block_until_ready()
+jax.jit(users)(jnp.arange(4.0)).block_until_ready()
+print(json.dumps(sorted(os.listdir(sys.argv[1]))))
+"""
+
+
+def test_the_packages_compiles_go_to_the_store_and_a_users_to_jaxs_cache(tmp_path):
+    """With the store on, the package's programs are not written to JAX's persistent cache
+    as well (the store keeps them); a user's own program still is."""
+    import json
+    import subprocess
+
+    env = {**os.environ, "SOSTIAE_JAX_CACHE_DIR": str(tmp_path), "JAX_PLATFORMS": "cpu"}
+    env.pop("SOSTIAE_JAX_PROGRAM_STORE", None)
+    done = subprocess.run(
+        [sys.executable, "-c", _CACHE_WRITES, str(tmp_path)],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    names = json.loads(done.stdout.strip().splitlines()[-1])
+    assert "programs" in names and len(list((tmp_path / "programs").glob("*.program"))) == 1
+    entries = [name for name in names if name != "programs" and not name.endswith("-atime")]
+    assert any("users" in name for name in entries), names
+    assert not any("packaged" in name for name in entries), names
 
 
 def test_a_program_jax_already_holds_is_compiled_again_for_the_store(store, monkeypatch):
