@@ -474,7 +474,6 @@ def projected_gauss_newton(
     patience: int = 4,
     tolerance: float = 1e-10,
     solve: np.ndarray | None = None,
-    start: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Batched projected Gauss-Newton with backtracking.
 
@@ -490,25 +489,12 @@ def projected_gauss_newton(
     again (the polish of the 264-case grid spent 2027 lane-evaluations with those tries and
     1645 without, ``benchmarks/search_knobs.py``). Problems that ``solve (P,)`` marks False
     (a chunk's padding) are frozen from the start and never evaluated as active (their ``f``
-    is whatever ``evaluate`` gives for them). ``start``, ``(f (P,), step (P, 3))``, is what
-    ``evaluate`` gives at ``theta0`` where the caller has it already (``theta0`` must then lie
-    within the bounds): the loop begins with it instead of that first evaluation. The loop ends
-    when every problem has converged, or after ``iterations`` evaluations (``start``'s not
-    counted). Returns ``(theta, f, evaluations)``.
+    is whatever ``evaluate`` gives for them). The loop ends when every problem has
+    converged, or after ``iterations`` evaluations. Returns ``(theta, f, evaluations)``.
     """
     theta = np.clip(np.asarray(theta0, dtype=np.float64), lower, upper)
     solve = np.ones(theta.shape[0], dtype=bool) if solve is None else np.asarray(solve, bool)
-    if start is None:
-        f, step = evaluate(theta, solve)
-    else:
-        if not np.array_equal(theta, theta0):
-            raise ValueError("start: theta0 lies outside the bounds; pass start=None")
-        f, step = (np.array(start[0], dtype=np.float64), np.array(start[1], dtype=np.float64))
-        if f.shape != theta.shape[:1] or step.shape != theta.shape:
-            raise ValueError(
-                f"start: shapes {f.shape} and {step.shape}, expected {theta.shape[:1]} and "
-                f"{theta.shape} (f and step at theta0)"
-            )
+    f, step = evaluate(theta, solve)
     alpha = np.ones(theta.shape[0])
     stalls = np.where(solve & np.isfinite(f) & np.any(step != 0.0, axis=1), 0, patience)
     done = 0

@@ -331,13 +331,11 @@ def refine(
     iterations: int,
     tolerance: float = 1e-10,
     patience: int = 4,
-    start: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Projected Gauss-Newton from theta ``(G, P, 3)`` on the ``role`` grid (``tolerance``,
     ``patience``: see :func:`~sostiae_jax.gauss_newton.projected_gauss_newton`); chunks of
     single-lane problems longer than a tile run in tiles (:data:`REFINE_TILE`, and
-    :data:`POLISH_TILE` on the reporting grid). ``start``, ``(f (G, P), step (G, P, 3))``:
-    the evaluation at theta where the caller has it (:func:`report_values`).
+    :data:`POLISH_TILE` on the reporting grid).
 
     Returns ``(theta (G, P, 3), f (G, P), evaluations)``.
     """
@@ -356,67 +354,23 @@ def refine(
             patience=patience,
             tolerance=tolerance,
             solve=real,
-            start=None if start is None else (start[0].reshape(-1), start[1].reshape(-1, 3)),
         )
     return flat.reshape(theta.shape), f.reshape(points, chunk.size), evaluations
-
-
-#: The ranking of the refined candidates on the reporting grid runs the polish's program (its
-#: objective and Newton step, :func:`report_values`) rather than an objective program of its
-#: own, and the chosen candidate's value and step begin the polish: a cold process compiles
-#: one program fewer per chunk, and the polish's first evaluation is not repeated.
-RANK_WITH_POLISH = True
-
-
-def _ranks_with_polish(chunk: Chunk, options: TuneOptions) -> bool:
-    return (
-        RANK_WITH_POLISH
-        and options.method == "gauss-newton"
-        and options.polish_iterations > 0
-        and chunk.members(1) is None
-    )
-
-
-def report_values(
-    chunk: Chunk, theta: np.ndarray, options: TuneOptions
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """The objective ``(G, P)`` at theta ``(G, P, 3)`` on the reporting grid and the polish's
-    step there ``(G, P, 3)``, computed by the polish's program (tiles of :data:`POLISH_TILE`
-    lanes, or one call per point of a chunk that the polish runs whole) where the search ranks
-    with it (:data:`RANK_WITH_POLISH`, single-lane problems, a polish); else the objective
-    alone (:func:`objective_values`) and ``None``."""
-    if not _ranks_with_polish(chunk, options):
-        return objective_values(chunk, "report", theta), None
-    points = theta.shape[0]
-    polish = _Refinement(chunk, "report", 1)
-    if polish.in_tiles:  # the points' lanes in the polish's tiles
-        ranking = _Refinement(chunk, "report", points)
-        with _tile_pool(True) as ranking.pool:
-            f, step = ranking.evaluate(theta.reshape(-1, 3), np.ones(ranking.total, dtype=bool))
-        return f.reshape(points, chunk.size), step.reshape(theta.shape)
-    every = np.ones(chunk.size, dtype=bool)
-    calls = [partial(polish.evaluate, theta[k], every) for k in range(points)]
-    with _tile_pool(points > 1) as pool:
-        outputs = run_calls(calls, pool)
-    return np.stack([f for f, _ in outputs]), np.stack([step for _, step in outputs])
 
 
 def later_warm_ups(chunk: Chunk, options: TuneOptions) -> list[Callable[[], None]]:
     """The warm-ups of the search's stages on the reporting grid (see
     :meth:`sostiae_jax._setup._Program.warm`), in the order the search needs them: the
-    ranking's objective (a step per group; none where the polish's program ranks, see
-    :func:`report_values`), then the polish's evaluations. Run on another
+    ranking's objective (a step per group), then the polish's evaluations. Run on another
     thread while the search grid's stages run, their compiles overlap that work
     (``runner.COMPILE_AHEAD``). None for ``method="optax"``."""
     if options.method != "gauss-newton":
         return []
     theta = np.zeros((min(options.refine, options.starts), chunk.size, 3))
-    steps: list[Callable[[], None]] = []
-    if not _ranks_with_polish(chunk, options):  # else the polish's program ranks
-        steps += [
-            partial(_warm_objective, batch, blocks[0])
-            for batch, blocks in _objective_blocks(chunk, "report", theta)
-        ]
+    steps: list[Callable[[], None]] = [
+        partial(_warm_objective, batch, blocks[0])
+        for batch, blocks in _objective_blocks(chunk, "report", theta)
+    ]
     if options.polish_iterations > 0:
         steps.append(partial(_warm_refinement, chunk, "report", 1))
     return steps
@@ -449,53 +403,26 @@ def stable_candidates(chunk: Chunk, candidates: np.ndarray) -> np.ndarray:
 
 def _select(chunk: Chunk, candidates: np.ndarray, losses: np.ndarray):
     """Per problem, the candidate ``(P, C, 3)`` of least loss ``(P, C)`` among the stable
-    ones, whether there was one (else the least-loss candidate), the picked candidate's
-    loss (``inf`` where it is not finite) and its index ``(P,)``."""
+    ones, whether there was one (else the least-loss candidate), and the picked candidate's
+    loss (``inf`` where it is not finite)."""
     stable = stable_candidates(chunk, candidates)
     finite = np.where(np.isfinite(losses), losses, np.inf)
     ranked = np.where(stable, finite, np.inf)
     any_stable = np.isfinite(ranked).any(axis=1)
     pick = np.where(any_stable, ranked.argmin(axis=1), finite.argmin(axis=1))
     rows = np.arange(chunk.size)
-    return candidates[rows, pick], any_stable, finite[rows, pick], pick
+    return candidates[rows, pick], any_stable, finite[rows, pick]
 
 
-class _Start:
-    """The polish's first evaluation ``(f (P,), step (P, 3))`` at the chosen points, while
-    every problem's is known (see :func:`report_values`)."""
-
-    def __init__(self, f: np.ndarray, step: np.ndarray | None, pick: np.ndarray):
-        rows = np.arange(pick.size)
-        self.f = f[pick, rows]  # as evaluated (a NaN stays NaN)
-        self.step = None if step is None else step[pick, rows]
-
-    def update(self, better: np.ndarray, other: _Start) -> None:
-        """Take ``other``'s evaluation where ``better`` (P,) is set."""
-        if self.step is None or other.step is None:
-            self.step = None
-            return
-        self.f = np.where(better, other.f, self.f)
-        self.step = np.where(better[:, None], other.step, self.step)
-
-    def forget(self, where: np.ndarray) -> None:
-        """The chosen points changed where ``where`` (P,) is set, to points not evaluated."""
-        if np.any(where):
-            self.step = None
-
-    def evaluation(self) -> tuple[np.ndarray, np.ndarray] | None:
-        return None if self.step is None else (self.f[None], self.step[None])
-
-
-def _refine_best(chunk: Chunk, options: TuneOptions, points: np.ndarray, count: int):
+def _refine_best(chunk: Chunk, points: np.ndarray, count: int, iterations: int):
     """Screen ``points (S, P, 3)`` on the search grid, refine the ``count`` best there and
     evaluate them on the reporting grid: ``(refined (count, P, 3), decided (count, P),
-    steps (count, P, 3) or None, evaluations)`` (see :func:`report_values`)."""
+    evaluations)``."""
     loss = objective_values(chunk, "search", points)
     best = np.argsort(loss, axis=0, kind="stable")[:count]
     theta = points[best, np.arange(chunk.size)[None, :]]
-    refined, _, evaluations = refine(chunk, "search", theta, options.iterations)
-    decided, steps = report_values(chunk, refined, options)
-    return refined, decided, steps, evaluations
+    refined, _, evaluations = refine(chunk, "search", theta, iterations)
+    return refined, objective_values(chunk, "report", refined), evaluations
 
 
 def hop_points(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, round_: int) -> np.ndarray:
@@ -509,21 +436,19 @@ def hop_points(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, round_: i
     return np.clip(np.maximum(chosen, floor)[None] * factors, chunk.lower, chunk.upper)
 
 
-def _hop(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, value: np.ndarray, start: _Start):
-    """Rounds of basin hopping around ``chosen (P, 3)`` (reporting-grid objective ``value``;
-    ``start`` follows the chosen points)."""
+def _hop(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, value: np.ndarray):
+    """Rounds of basin hopping around ``chosen (P, 3)`` (reporting-grid objective ``value``)."""
     evaluations = 0
     count = min(options.refine, options.starts)
     for round_ in range(options.hops):
         points = hop_points(chunk, options, chosen, round_)
-        refined, decided, steps, spent = _refine_best(chunk, options, points, count)
+        refined, decided, spent = _refine_best(chunk, points, count, options.iterations)
         evaluations += spent
         # the candidate is the round's least-loss stable one, if any
-        candidate, stable, loss, pick = _select(chunk, refined.transpose(1, 0, 2), decided.T)
+        candidate, stable, loss = _select(chunk, refined.transpose(1, 0, 2), decided.T)
         better = stable & (loss < value)
         chosen = np.where(better[:, None], candidate, chosen)
         value = np.where(better, loss, value)
-        start.update(better, _Start(decided, steps, pick))
     return chosen, evaluations
 
 
@@ -541,24 +466,21 @@ def search_chunk(chunk: Chunk, options: TuneOptions) -> SearchOutcome:
     pick = np.concatenate([np.zeros((1, chunk.size), dtype=int), best], axis=0)  # (R, P)
     theta = screened[pick, np.arange(chunk.size)[None, :]]
     refined, _, evaluations = refine(chunk, "search", theta, options.iterations)
-    # (R, P) on the grid that decides, with the polish's steps there where it ranks
-    decided, steps = report_values(chunk, refined, options)
+    decided = objective_values(chunk, "report", refined)  # (R, P) on the grid that decides
     # value: the chosen point's objective on the reporting grid
-    chosen, any_stable, value, pick = _select(chunk, refined.transpose(1, 0, 2), decided.T)
-    start = _Start(decided, steps, pick)
+    chosen, any_stable, value = _select(chunk, refined.transpose(1, 0, 2), decided.T)
     if not np.all(any_stable):  # fall back on the screened points for those problems
         screened_report = objective_values(chunk, "report", screened)
-        fallback, fallback_stable, fallback_value, _ = _select(
+        fallback, fallback_stable, fallback_value = _select(
             chunk, screened.transpose(1, 0, 2), screened_report.T
         )
         use = ~any_stable & fallback_stable
         chosen = np.where(use[:, None], fallback, chosen)
         value = np.where(use, fallback_value, value)
         any_stable = any_stable | fallback_stable
-        start.forget(use)
     if chunk.hard and options.hops > 0:
         value = np.where(any_stable, value, np.inf)
-        chosen, spent = _hop(chunk, options, chosen, value, start)
+        chosen, spent = _hop(chunk, options, chosen, value)
         evaluations += spent
         any_stable = any_stable | stable_candidates(chunk, chosen[:, None, :])[:, 0]
     if options.polish_iterations > 0:
@@ -569,7 +491,6 @@ def search_chunk(chunk: Chunk, options: TuneOptions) -> SearchOutcome:
             options.polish_iterations,
             POLISH_TOLERANCE,
             POLISH_PATIENCE,
-            start.evaluation(),
         )
         evaluations += spent
         keep = stable_candidates(chunk, polished[0][:, None, :])[:, 0] | ~any_stable
