@@ -74,6 +74,17 @@ def _clean() -> bool:
 STORE_VARIANT: dict[str, Any] = {"xla_cpu_enable_fast_math": False}
 
 
+class _Loaded:
+    """A program loaded from the :func:`program_store`; ``proven`` once a call of it has run
+    in this process (see :meth:`_Program._first_run`)."""
+
+    __slots__ = ("executable", "proven")
+
+    def __init__(self, executable: Any):
+        self.executable = executable
+        self.proven = False
+
+
 class _Unkeyed(Exception):
     """A call whose program cannot be named across processes (it runs through ``jax.jit``)."""
 
@@ -110,8 +121,7 @@ class _Program:
         names = list(inspect.signature(function).parameters)
         self._static_positions = frozenset(names.index(n) for n in self._static if n in names)
         self._name = f"{function.__module__}.{function.__qualname__}"
-        self._loaded: dict[Any, Any] = {}
-        self._unproven: set[Any] = set()  # keys loaded from the store, not yet run here
+        self._loaded: dict[Any, Any] = {}  # compiled programs, or _Loaded ones
         self._first_calls: dict[Any, threading.Lock] = {}  # per key
         self._warmed: set[Any] = set()  # keys warmed without the store (jax.jit holds them)
         _PROGRAMS.add(self)
@@ -130,40 +140,54 @@ class _Program:
             key, dynamic = self._key(args, kwargs)
         except Exception:  # noqa: BLE001 (placed arrays, or bad input: jax.jit says what)
             return self.top(*args, **kwargs)
-        compiled = self._ready(store, key, args, kwargs)
-        if key in self._unproven:
-            return self._first_run(store, key, compiled, args, kwargs, dynamic)
-        return compiled(*dynamic[0], **dynamic[1])
+        return self._run(store, key, self._ready(store, key, args, kwargs), args, kwargs, dynamic)
+
+    def _run(
+        self,
+        store: str,
+        key: Any,
+        program: Any,
+        args: tuple,
+        kwargs: dict,
+        dynamic: tuple[tuple, dict],
+    ) -> Any:
+        """Run the call with ``program`` (compiled here, or loaded from the store: the first
+        call of a loaded one checks it, see :meth:`_first_run`)."""
+        if type(program) is not _Loaded:
+            return program(*dynamic[0], **dynamic[1])
+        if program.proven:
+            return program.executable(*dynamic[0], **dynamic[1])
+        return self._first_run(store, key, program, args, kwargs, dynamic)
 
     def _first_run(
         self,
         store: str,
         key: Any,
-        loaded: Any,
+        loaded: _Loaded,
         args: tuple,
         kwargs: dict,
         dynamic: tuple[tuple, dict],
     ) -> Any:
-        """The first call of a program loaded from the store: one that fails to run (as XLA's
-        incomplete copies do, ``NOT_FOUND`` at run time) is compiled again, replaces the
-        stored one, and runs the call."""
+        """A call of a loaded program that has not run yet in this process. One that fails to
+        run (``JaxRuntimeError``, as XLA's incomplete copies fail with ``NOT_FOUND``) is
+        compiled again, without the store (stored anew where it can be), unless another thread
+        has put another program in its place meanwhile; the call then runs with that program,
+        and an error it raises too is the caller's."""
         import jax
 
         try:  # (an executable's failure shows when its outputs are ready)
-            output = jax.block_until_ready(loaded(*dynamic[0], **dynamic[1]))
+            output = jax.block_until_ready(loaded.executable(*dynamic[0], **dynamic[1]))
         except jax.errors.JaxRuntimeError as error:
             _log.debug("stored program %s does not run: %s", self._name, error)
             with self._first_calls.setdefault(key, threading.Lock()):
-                if self._loaded.get(key) is loaded:  # (another thread may have replaced it)
-                    del self._loaded[key]
-                    self._unproven.discard(key)
+                current = self._loaded.get(key)
+                if current is None or (type(current) is _Loaded and not current.proven):
                     generation = _GENERATION[0]
-                    compiled = self._load_or_compile(store, key, args, kwargs, load=False)
+                    current = self._load_or_compile(store, key, args, kwargs, load=False)
                     if generation == _GENERATION[0]:
-                        self._loaded[key] = compiled
-                    return compiled(*dynamic[0], **dynamic[1])
-            return self._ready(store, key, args, kwargs)(*dynamic[0], **dynamic[1])
-        self._unproven.discard(key)
+                        self._loaded[key] = current
+            return self._run(store, key, current, args, kwargs, dynamic)
+        loaded.proven = True
         return output
 
     def warm(self, *args: Any, **kwargs: Any) -> None:
@@ -245,10 +269,12 @@ class _Program:
         kwargs: dict,
         load: bool = True,
     ) -> Any:
-        """The compiled program of ``key``: from the store (unless not ``load``; its first
-        call is checked, see :meth:`_first_run`), else lowered and compiled as ``jax.jit``
-        would (JAX's persistent cache read, not written: the store keeps it) and stored if it
-        can be (:func:`_store`)."""
+        """The compiled program of ``key``: from the store (unless not ``load``; a
+        :class:`_Loaded`, checked by its first call, see :meth:`_first_run`), else lowered and
+        compiled as ``jax.jit`` would and stored if it can be (:func:`_store`). A program
+        meant for the store is not written to JAX's persistent cache as well
+        (:func:`_compile`); one the store cannot take (a custom call outside LAPACK, see
+        :func:`_prepare_targets`) is compiled through JAX's cache as usual."""
         from jax.experimental import serialize_executable
 
         tree, types, statics, context = key
@@ -264,14 +290,18 @@ class _Program:
             with open(path, "rb") as file:
                 payload, out_tree, targets = pickle.load(file)
             _prepare_targets(targets)
-            loaded = serialize_executable.deserialize_and_load(payload, tree, out_tree)
-            self._unproven.add(key)
-            return loaded
+            return _Loaded(serialize_executable.deserialize_and_load(payload, tree, out_tree))
         except FileNotFoundError:
             pass
         except Exception as error:  # noqa: BLE001 (a stale or damaged file: compile again)
             _log.debug("stored program %s not loaded: %s", path, error)
         lowered = self.top.lower(*args, **kwargs)
+        targets = sorted(set(_CUSTOM_CALL.findall(lowered.as_text())))
+        try:
+            _prepare_targets(targets)  # refuses a target a new process might not have ready
+        except ValueError as error:
+            _log.debug("program %s not storable: %s", path, error)
+            return lowered.compile()
         compiled, fresh = _compile(lowered, None)
         storable = compiled
         if not fresh:  # JAX's cache (or its memory) answered: not storable, see _store
@@ -279,8 +309,8 @@ class _Program:
             if not fresh:
                 return compiled
         try:
-            _store(path, storable, lowered)
-        except Exception as error:  # noqa: BLE001 (not storable: the next process compiles)
+            _store(path, storable, targets)
+        except Exception as error:  # noqa: BLE001 (the next process compiles it again)
             _log.debug("program %s not stored: %s", path, error)
         return storable
 
@@ -329,24 +359,25 @@ def _no_cache_write() -> Any:
     try:
         from jax._src import config
 
-        return config.persistent_cache_min_compile_time_secs(math.inf)
-    except (ImportError, AttributeError, TypeError):
-        return contextlib.nullcontext()
+        setting = config.persistent_cache_min_compile_time_secs
+        if isinstance(setting, config.State):
+            return setting(math.inf)
+    except Exception:  # noqa: BLE001 (a private setting: any other JAX writes as before)
+        pass
+    return contextlib.nullcontext()
 
 
-def _store(path: str, compiled: Any, lowered: Any) -> None:
-    """Write ``compiled`` (with the XLA custom calls ``lowered`` makes) to ``path``.
+def _store(path: str, compiled: Any, targets: list[str]) -> None:
+    """Write ``compiled`` (and the XLA custom calls it makes, ``targets``) to ``path``.
 
     XLA's CPU executables do not always survive the round trip: one that JAX loaded from its
     persistent cache serialises without the code of its kernels (its copy fails with
     ``NOT_FOUND: Function ... not found``, jax 0.10.2). Only programs that XLA has just
     compiled are offered here (:func:`_compile`); the first call of a loaded program catches
     any other (:meth:`_Program._first_run`). Loading the copy back here to run it cost a cold
-    264-case run 0.4 s of CPU (``benchmarks/README.md``)."""
+    264-case run 0.39 s of CPU (``benchmarks/README.md``)."""
     from jax.experimental import serialize_executable
 
-    targets = sorted(set(_CUSTOM_CALL.findall(lowered.as_text())))
-    _prepare_targets(targets)  # refuses a target that a new process might not have ready
     payload, _, out_tree = serialize_executable.serialize(compiled)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     temporary = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
@@ -376,7 +407,6 @@ def clear_programs() -> None:
     _GENERATION[0] += 1  # a program being made ready meanwhile is not kept (_Program._ready)
     for program in list(_PROGRAMS):
         program._loaded.clear()
-        program._unproven.clear()
         program._first_calls.clear()
         program._warmed.clear()
     jax.clear_caches()
@@ -476,14 +506,17 @@ def program_store() -> str | None:
     finds there: keep the directory your own.
 
     The first call of a program loaded from the store checks it: one that does not run is
-    compiled again and replaces the stored one (:meth:`_Program._first_run`). The package's
-    compiles go to the store and not to JAX's cache (:func:`_compile`). After a change to the
-    package every program is compiled once again, also where JAX's cache still has it (from
-    an older version of the package): an executable loaded from that cache cannot be
-    stored, so the program is compiled anew under :data:`STORE_VARIANT`. Measured by
-    ``benchmarks/program_store.py`` (2026-12-15, 2-core Xeon VM, jax 0.10.2): a warm-cache
-    ``tune-batch`` of the 264-case grid 7.0-7.5 s without the store, 4.9-5.0 s with it (38
-    mixed plants: 9.9-11.0 s, 4.1-4.5 s); writing costs a cold process 0.5-1.7 s.
+    compiled again and stored anew (:meth:`_Program._first_run`). A program meant for the
+    store is not written to JAX's cache as well (:func:`_compile`); a call that cannot be
+    keyed, or a program the store refuses, goes through JAX's cache as any ``jax.jit``. After
+    a change to the package every program is compiled once again, also where JAX's cache
+    still has it (from an older version of the package): an executable loaded from that
+    cache cannot be stored, so the program is compiled anew under :data:`STORE_VARIANT`.
+    Measured by ``benchmarks/program_store.py`` (2026-12-15, 2-core Xeon VM, jax 0.10.2): a
+    warm-cache ``tune-batch`` of the 264-case grid 7.0-7.5 s without the store, 4.9-5.0 s
+    with it (38 mixed plants: 9.9-11.0 s, 4.1-4.5 s); writing cost a cold process 0.5-1.7 s
+    then, when each program was also loaded back and written to JAX's cache (2026-12-16:
+    serialising and writing 0.18 s of CPU for the 264-case grid's five programs).
     """
     import jax
 

@@ -3,6 +3,8 @@ and the guard against XLA's memory maps (relieve_map_pressure)."""
 
 import os
 import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -209,6 +211,8 @@ def test_a_stored_program_that_does_not_run_is_compiled_again_and_replaced(store
         return x + 1.0
 
     assert float(program(1.0)) == 2.0 and len(_stored(store)) == 1
+    (path,) = store.glob("*.program")
+    os.utime(path, ns=(0, 0))  # so that the rewrite shows
     real_load, real_store = serialize_executable.deserialize_and_load, _setup._store
     loads, stores = [], []
 
@@ -228,6 +232,7 @@ def test_a_stored_program_that_does_not_run_is_compiled_again_and_replaced(store
     monkeypatch.setattr(_setup, "_store", counted)
     program._loaded.clear()  # as a new process
     assert float(program(4.0)) == 5.0 and loads == [True] and stores == [True]
+    assert path.stat().st_mtime_ns > 0  # written anew
     assert float(program(5.0)) == 6.0 and loads == [True] and stores == [True]
     monkeypatch.setattr(serialize_executable, "deserialize_and_load", real_load)
     program._loaded.clear()
@@ -248,7 +253,9 @@ def test_a_loaded_program_is_checked_by_its_first_call_and_a_lasting_error_is_ra
 
     assert float(program(1.0)) == 2.0
     program._loaded.clear()
-    assert float(program(2.0)) == 4.0 and not program._unproven  # loaded, then checked
+    assert float(program(2.0)) == 4.0  # loaded, then checked by this call
+    (loaded,) = program._loaded.values()
+    assert type(loaded) is _setup._Loaded and loaded.proven
     program._loaded.clear()
     attempts = []
 
@@ -257,14 +264,70 @@ def test_a_loaded_program_is_checked_by_its_first_call_and_a_lasting_error_is_ra
 
     def load_or_compile(store, key, args, kwargs, load=True):
         attempts.append(load)
-        if load:
-            program._unproven.add(key)
-        return failing
+        return _setup._Loaded(failing) if load else failing
 
     monkeypatch.setattr(program, "_load_or_compile", load_or_compile)
     with pytest.raises(jax.errors.JaxRuntimeError, match="RESOURCE_EXHAUSTED"):
         program(3.0)
-    assert attempts == [True, False] and not program._unproven
+    assert attempts == [True, False]
+    with pytest.raises(jax.errors.JaxRuntimeError, match="RESOURCE_EXHAUSTED"):
+        program(3.0)  # the fresh program is kept: its own errors are the caller's
+    assert attempts == [True, False]
+
+
+def test_threads_meeting_a_loaded_program_that_does_not_run_compile_it_once(store, monkeypatch):
+    """Two threads whose first calls of a loaded copy fail together: one compiles the program
+    again, the other runs the call with that program; both get their values."""
+    import jax
+    from jax.experimental import serialize_executable
+
+    @_setup.jit
+    def program(x):
+        return x - 1.0
+
+    assert float(program(1.0)) == 0.0
+    program._loaded.clear()
+    together = threading.Barrier(2, timeout=30)
+
+    def broken(*_):
+        def run(*__):
+            together.wait()  # both threads are inside the failing call
+            raise jax.errors.JaxRuntimeError("NOT_FOUND: Function wrapped_iota not found")
+
+        return run
+
+    made = []
+    real = program._load_or_compile
+
+    def counted(*args, load=True):
+        made.append(load)
+        return real(*args, load=load)
+
+    monkeypatch.setattr(serialize_executable, "deserialize_and_load", broken)
+    monkeypatch.setattr(program, "_load_or_compile", counted)
+    with ThreadPoolExecutor(2) as pool:
+        values = list(pool.map(lambda x: float(program(x)), [5.0, 7.0]))
+    assert values == [4.0, 6.0] and made == [True, False]  # loaded once, compiled once
+
+
+def test_a_program_the_store_refuses_is_compiled_through_jaxs_cache(store, monkeypatch):
+    """A program whose custom calls a new process might not have ready is not stored; it is
+    compiled as jax.jit would (JAX's cache written as usual), not by the store's compile."""
+
+    def refuse(targets):
+        raise ValueError("custom calls outside LAPACK: ['other']")
+
+    def unexpected(*_):
+        raise AssertionError("compiled for the store")
+
+    monkeypatch.setattr(_setup, "_prepare_targets", refuse)
+    monkeypatch.setattr(_setup, "_compile", unexpected)
+
+    @_setup.jit
+    def program(x):
+        return x / 2.0
+
+    assert float(program(3.0)) == 1.5 and _stored(store) == []
 
 
 _CACHE_WRITES = """
@@ -295,6 +358,13 @@ def test_the_packages_compiles_go_to_the_store_and_a_users_to_jaxs_cache(tmp_pat
     as well (the store keeps them); a user's own program still is."""
     import json
     import subprocess
+
+    from jax._src import config
+
+    if not isinstance(
+        getattr(config, "persistent_cache_min_compile_time_secs", None), config.State
+    ):
+        pytest.skip("this JAX has no thread-local minimum compile time: its cache is written")
 
     env = {**os.environ, "SOSTIAE_JAX_CACHE_DIR": str(tmp_path), "JAX_PLATFORMS": "cpu"}
     env.pop("SOSTIAE_JAX_PROGRAM_STORE", None)
