@@ -43,6 +43,7 @@ projected Adam needed hundreds and BFGS stalls at the L1 objective's kinks
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -154,6 +155,12 @@ def _solve(hessian, gradient, free, xp=np):
     system = xp.where(xp.isfinite(system), system, 0.0) + 1e-300 * eye
     rhs = free * xp.where(xp.isfinite(gradient), gradient, 0.0)
     return -xp.linalg.solve(system, rhs[..., None])[..., 0]
+
+
+#: :func:`_solve` in ``jax.numpy``. The device steps' small helpers are jitted with
+#: ``inline=True``: a program's calls of one shape share one trace (a cold process traces less),
+#: and their equations are inlined, so the program is the one written out.
+_solve_device = jax.jit(partial(_solve, xp=jnp), inline=True)
 
 
 def _smooth_max(q, tau):
@@ -294,6 +301,7 @@ def segment_model(r, jac, weights, chain):
     return hessian, correction
 
 
+@partial(jax.jit, inline=True)
 def _assemble(pairs):
     """``(..., 3, 3)`` from the six distinct entries ``(6, ...)`` in :data:`_PAIRS` order."""
     rows = [
@@ -336,14 +344,10 @@ def _device_step(
         return jnp.where(jnp.isfinite(d), d, -g)
 
     def along(d):
-        d = d.astype(e.dtype)
-        return jac[0] * d[:, :1] + jac[1] * d[:, 1:2] + jac[2] * d[:, 2:]
+        return _along(jac, d.astype(e.dtype))
 
     def value(r):
-        magnitude = jnp.abs(r)
-        if quadratic is not None:
-            magnitude = jnp.where(quadratic, r * r, magnitude)
-        return jnp.sum(weights * magnitude, -1)
+        return _model_value(r, weights, quadratic)
 
     def body(_, d):
         r = e + along(d)
@@ -365,10 +369,10 @@ def _device_step(
         majoriser = jnp.stack(majoriser).astype(theta.dtype)
         gradient = jnp.stack(gradient).astype(theta.dtype)
         newton_h = crossing.astype(theta.dtype) + MAJORISER_SHARE * majoriser
-        newton = _solve(
-            _assemble(newton_h), (gradient + jnp.stack(smooth).astype(theta.dtype)).T, free, xp=jnp
+        newton = _solve_device(
+            _assemble(newton_h), (gradient + jnp.stack(smooth).astype(theta.dtype)).T, free
         )
-        irls = _solve(_assemble(majoriser), gradient.T, free, xp=jnp)
+        irls = _solve_device(_assemble(majoriser), gradient.T, free)
         ahead = along(newton)
         trials = jnp.stack([value(r + a * ahead) for a in MODEL_ALPHAS])  # (A, K)
         best = jnp.argmin(trials, axis=0)
@@ -378,6 +382,22 @@ def _device_step(
 
     d = jax.lax.fori_loop(0, inner, body, jnp.zeros_like(theta))
     return jnp.where(jnp.isfinite(d), d, -g)
+
+
+@partial(jax.jit, inline=True)
+def _along(jac, d):
+    """The residuals' change ``J d`` per row, ``(K, n)``, for steps ``d (K, 3)``."""
+    return jac[0] * d[:, :1] + jac[1] * d[:, 1:2] + jac[2] * d[:, 2:]
+
+
+@partial(jax.jit, inline=True)
+def _model_value(r, weights, quadratic):
+    """The model's objective ``(K,)`` at residuals ``r (K, n)``: ``sum w |r|`` (``w r^2`` on
+    the rows ``quadratic`` marks, if any)."""
+    magnitude = jnp.abs(r)
+    if quadratic is not None:
+        magnitude = jnp.where(quadratic, r * r, magnitude)
+    return jnp.sum(weights * magnitude, -1)
 
 
 #: The IRLS step runs over tiles of this many lanes (``jax.lax.map``), each through all its
@@ -421,7 +441,7 @@ def _irls_lanes(tile, inner: int):
         # and in a batch of three, test_api)
         products = [omega * jac[i] * jac[j] for i, j in _PAIRS] + [slope * jac[i] for i in range(3)]
         sums = jnp.sum(jnp.stack(products), axis=-1).astype(free.dtype)  # (9, K)
-        return d + _solve(_assemble(sums[:6]), sums[6:].T, free, xp=jnp)
+        return d + _solve_device(_assemble(sums[:6]), sums[6:].T, free)
 
     return jax.lax.fori_loop(0, inner, body, jnp.zeros_like(free))
 

@@ -19,6 +19,7 @@ an input dead time); the tests check them against the reference kernels and pyth
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +43,7 @@ TAYLOR_NORM = 0.5
 _INV_FACTORIAL = [1.0 / math.factorial(k) for k in range(13)]
 
 
+@partial(jax.jit, inline=True)
 def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
     """Lane-wise matrix product ``(m, k, B) x (k, n, B) -> (m, n, B)``."""
     acc = a[:, 0, None, :] * b[None, 0]
@@ -50,6 +52,7 @@ def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
     return acc
 
 
+@partial(jax.jit, inline=True)
 def _mv(a: jax.Array, x: jax.Array) -> jax.Array:
     """Lane-wise matrix-vector product ``(m, k, B) x (k, B) -> (m, B)``."""
     acc = a[:, 0] * x[0]
@@ -111,6 +114,7 @@ def default_block(n_steps: int) -> int:
     return 4 if n_steps <= 1024 else 32
 
 
+@partial(jax.jit, inline=True)
 def _augmented(lane: LaneArrays, gains, exo):
     """One lane's ``[[A, B exo], [0, 0]]``, ``x(0+)`` and output rows over ``[x, 1]``."""
     law = continuous_law(gains, lane.ideal, lane.filtered, lane.tf, lane.b, lane.c, xp=jnp)
@@ -200,6 +204,7 @@ def delay_block(delay_steps) -> int:
     return min(MAX_DELAY_BLOCK, 1 << (shortest.bit_length() - 1))
 
 
+@partial(jax.jit, inline=True)
 def _delay_parts(lane: LaneArrays, gains, exo):
     """One lane's generator (:func:`sostiae_jax.simulate.delay_generator`), its rows of ``u``
     and ``y`` and the jump of ``z`` at ``t = L`` for the setpoint step ``r``."""

@@ -196,3 +196,44 @@ def test_delay_response_lanes_is_the_reference_kernel(dead_steps, block):
 def test_delay_block_is_a_power_of_two_within_the_shortest_dead_time():
     assert [lanes.delay_block([m]) for m in (1, 2, 3, 4, 7, 8, 9, 100)] == [1, 2, 2, 4, 4, 8, 8, 8]
     assert lanes.delay_block([12, 5, 40]) == 4
+
+
+def test_the_kernels_jitted_helpers_leave_the_program_as_written_out(monkeypatch):
+    """``_mm``, ``_mv``, ``_augmented`` (lanes) and the device step's helpers are jitted with
+    ``inline=True`` so that a program traces each shape once: the traced program is the one
+    the plain functions give, equation for equation (so the compiled code, and every result,
+    is the same)."""
+    from sostiae_jax import gauss_newton
+
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(5, 5, 6)) * 0.7)
+    jac = jnp.asarray(rng.normal(size=(3, 4, 9)))
+    r, weights = jnp.asarray(rng.normal(size=(4, 9))), jnp.ones((4, 9))
+    hessian = jnp.asarray(rng.normal(size=(6, 4)))
+
+    def programs():
+        def step(x, jac, r, weights, hessian):
+            d = jnp.ones((4, 3))
+            along = gauss_newton._along(jac, d)
+            value = gauss_newton._model_value(r + along, weights, None)
+            solved = gauss_newton._solve_device(
+                gauss_newton._assemble(hessian) + 4 * jnp.eye(3), d, jnp.ones((4, 3))
+            )
+            return lanes.expm_lanes(x)[0], lanes._mv(x, x[0]), value, solved
+
+        return str(jax.make_jaxpr(step)(x, jac, r, weights, hessian))
+
+    jitted = programs()
+    assert "pjit" not in jitted  # inlined
+    for module, name in (
+        (lanes, "_mm"),
+        (lanes, "_mv"),
+        (gauss_newton, "_along"),
+        (gauss_newton, "_model_value"),
+        (gauss_newton, "_assemble"),
+    ):
+        monkeypatch.setattr(module, name, getattr(module, name).__wrapped__)
+    monkeypatch.setattr(
+        gauss_newton, "_solve_device", functools.partial(gauss_newton._solve, xp=jnp)
+    )
+    assert programs() == jitted
