@@ -10,7 +10,12 @@ the package's programs is made ready (traced, lowered and compiled, or loaded:
 making ready, and when the search's stages run (screen, refinement, ranking, polish, report).
 The script prints each thread's intervals in order, from the call's start, and per thread its
 busy and waiting time: a gap in the main thread while the compile-ahead thread still compiles
-is time the call loses to the order of the compiles. Prints markdown.
+is time the call loses to the order of the compiles. A second table sums, over all threads,
+the seconds of the compile-side work: XLA's compiles, tracing and lowering (JAX's monitoring
+events), and the program store's own costs (the custom-call scan of the lowered text,
+serialising, loading a program back, writing JAX's persistent cache). Run it for two checkouts
+(``cd /tmp && PYTHONPATH=/tmp/other python /path/to/benchmarks/cold_timeline.py``: outside a
+checkout, whose directory would come first on the path) to compare. Prints markdown.
 """
 
 from __future__ import annotations
@@ -35,6 +40,40 @@ import throughput
 
 events = []  # (thread, what, start, end)
 lock = threading.Lock()
+costs = {}  # what -> seconds, summed over threads
+
+def cost(what, seconds):
+    with lock:
+        costs[what] = costs.get(what, 0.0) + seconds
+
+import jax
+import jax.monitoring as monitoring
+from jax.experimental import serialize_executable
+from jax._src import compilation_cache
+
+EVENTS = {
+    "/jax/core/compile/backend_compile_duration": "XLA compile",
+    "/jax/core/compile/jaxpr_trace_duration": "tracing",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lowering",
+}
+monitoring.register_event_duration_secs_listener(
+    lambda name, secs, **kw: cost(EVENTS[name], secs) if name in EVENTS else None
+)
+
+def costed(owner, attribute, what):
+    original = getattr(owner, attribute)
+    def wrapper(*args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return original(*args, **kwargs)
+        finally:
+            cost(what, time.perf_counter() - start)
+    setattr(owner, attribute, wrapper)
+
+costed(serialize_executable, "serialize", "store: serialise")
+costed(serialize_executable, "deserialize_and_load", "store: load a program")
+costed(compilation_cache, "put_executable_and_time", "JAX's cache: write")
+costed(jax.stages.Lowered, "as_text", "store: custom-call scan (lowered text)")
 
 def note(what, start):
     with lock:
@@ -78,7 +117,8 @@ cases = throughput._cases(throughput.SETS[sys.argv[1]][1]())
 t0 = time.perf_counter()
 sj.tune_cases(cases)
 total = time.perf_counter() - t0
-print(json.dumps({"t0": t0, "total": total, "events": events}))
+report = {"t0": t0, "total": total, "events": events, "costs": costs, "package": sj.__file__}
+print(json.dumps(report))
 """
 
 
@@ -100,11 +140,15 @@ def main() -> None:
     print(
         f"{platform.machine()}, {os.cpu_count()} cores, "
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; set ({args.set}), first call "
-        f"{report['total']:.2f} s in a fresh process, empty caches\n"
+        f"{report['total']:.2f} s in a fresh process, empty caches; package "
+        f"{os.path.dirname(report['package'])}\n"
     )
     print("| thread | what | from s | to s | seconds |\n|---|---|---|---|---|")
     for thread, what, start, end in sorted(report["events"], key=lambda e: (e[0], e[2])):
         print(f"| {thread} | {what} | {start - t0:.2f} | {end - t0:.2f} | {end - start:.2f} |")
+    print("\n| compile-side work (summed over threads) | seconds |\n|---|---|")
+    for what, seconds in sorted(report["costs"].items(), key=lambda item: -item[1]):
+        print(f"| {what} | {seconds:.2f} |")
 
 
 if __name__ == "__main__":
