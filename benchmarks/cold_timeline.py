@@ -60,24 +60,29 @@ monitoring.register_event_duration_secs_listener(
     lambda name, secs, **kw: cost(EVENTS[name], secs) if name in EVENTS else None
 )
 
-def costed(owner, attribute, what):
+def note(what, start):
+    with lock:
+        events.append((threading.current_thread().name, what, start, time.perf_counter()))
+
+# wrap owner.attribute: each call ends with record(label, start) (label may be a function of
+# the call's arguments)
+def timed(owner, attribute, label, record=note):
     original = getattr(owner, attribute)
     def wrapper(*args, **kwargs):
         start = time.perf_counter()
         try:
             return original(*args, **kwargs)
         finally:
-            cost(what, time.perf_counter() - start)
+            record(label(*args) if callable(label) else label, start)
     setattr(owner, attribute, wrapper)
 
-costed(serialize_executable, "serialize", "store: serialise")
-costed(serialize_executable, "deserialize_and_load", "store: load a program")
-costed(compilation_cache, "put_executable_and_time", "JAX's cache: write")
-costed(jax.stages.Lowered, "as_text", "store: custom-call scan (lowered text)")
+def costed(what, start):
+    cost(what, time.perf_counter() - start)
 
-def note(what, start):
-    with lock:
-        events.append((threading.current_thread().name, what, start, time.perf_counter()))
+timed(serialize_executable, "serialize", "store: serialise", costed)
+timed(serialize_executable, "deserialize_and_load", "store: load a program", costed)
+timed(compilation_cache, "put_executable_and_time", "JAX's cache: write", costed)
+timed(jax.stages.Lowered, "as_text", "store: custom-call scan (lowered text)", costed)
 
 original_load = setup._Program._load_or_compile
 def load_or_compile(self, store, key, *args, **kwargs):
@@ -98,16 +103,6 @@ def ready(self, store, key, *args, **kwargs):
         if first and time.perf_counter() - start > 0.005:
             note("ready " + self._name.rsplit(".", 1)[-1], start)
 setup._Program._ready = ready
-
-def timed(module, attribute, label):
-    original = getattr(module, attribute)
-    def wrapper(*args, **kwargs):
-        start = time.perf_counter()
-        try:
-            return original(*args, **kwargs)
-        finally:
-            note(label(*args) if callable(label) else label, start)
-    setattr(module, attribute, wrapper)
 
 timed(runner, "make_chunk", "make_chunk")
 timed(runner, "report_chunk", "report")
