@@ -354,7 +354,7 @@ def _compile(lowered: Any, options: dict[str, Any] | None) -> tuple[Any, bool]:
 def _no_cache_write() -> Any:
     """A context in which this thread's compiles are not written to JAX's persistent cache
     (its minimum compile time for an entry set to infinity, for this thread only). Writing
-    took a cold 264-case run 0.2-0.3 s of CPU for programs the store keeps as well
+    took a cold 264-case run 0.18-0.24 s for programs the store keeps as well
     (``benchmarks/README.md``). A JAX without that thread-local setting writes as before."""
     try:
         from jax._src import config
@@ -375,7 +375,7 @@ def _store(path: str, compiled: Any, targets: list[str]) -> None:
     ``NOT_FOUND: Function ... not found``, jax 0.10.2). Only programs that XLA has just
     compiled are offered here (:func:`_compile`); the first call of a loaded program catches
     any other (:meth:`_Program._first_run`). Loading the copy back here to run it cost a cold
-    264-case run 0.39 s of CPU (``benchmarks/README.md``)."""
+    264-case run 0.31-0.35 s (``benchmarks/README.md``)."""
     from jax.experimental import serialize_executable
 
     payload, _, out_tree = serialize_executable.serialize(compiled)
@@ -516,7 +516,7 @@ def program_store() -> str | None:
     warm-cache ``tune-batch`` of the 264-case grid 7.0-7.5 s without the store, 4.9-5.0 s
     with it (38 mixed plants: 9.9-11.0 s, 4.1-4.5 s); writing cost a cold process 0.5-1.7 s
     then, when each program was also loaded back and written to JAX's cache (2026-12-16:
-    serialising and writing 0.18 s of CPU for the 264-case grid's five programs).
+    serialising 0.12-0.14 s for the 264-case grid's five programs).
     """
     import jax
 
