@@ -5,15 +5,16 @@
     python benchmarks/versions.py --cases 2048 --once /tmp/ref . /tmp/ref .
     python benchmarks/versions.py --cache /tmp/caches /tmp/ref . /tmp/ref .
     python benchmarks/versions.py --process /tmp/ref . /tmp/ref .   # whole cold processes
+    python benchmarks/versions.py --calls 6 /tmp/ref . /tmp/ref .   # six warm calls each
 
 For each checkout: set (a) of throughput.py (264 cases, PID, the default options; ``--cases N``
 repeats it to N cases; ``--set b``: the 38 cases of set (b), built by the checkout under test,
-which older checkouts may lack), the first call in a fresh process (compiles included) and the
-second (warm; ``--once``: no second call), the first call's process CPU time (and so the
-cores it kept busy on average), and the sum of the objectives; ``--chunk-size N``
-passes ``TuneOptions(chunk_size=N)``. No persistent compile cache, unless ``--cache DIR``: each
-checkout then keeps its own in ``DIR/<n>`` (n its position in the list's distinct checkouts),
-so a checkout's second run in the list meets a warm cache.
+which older checkouts may lack), the first call in a fresh process (compiles included) and
+``--calls`` more (warm, default 1, their minimum and median; ``--once``: none), the first
+call's process CPU time (and so the cores it kept busy on average), and the sum of the
+objectives; ``--chunk-size N`` passes ``TuneOptions(chunk_size=N)``. No persistent compile
+cache, unless ``--cache DIR``: each checkout then keeps its own in ``DIR/<n>`` (n its position
+in the list's distinct checkouts), so a checkout's second run in the list meets a warm cache.
 Set (a) uses only ``make_case`` and ``tune_cases``, which every version has.
 
 ``--process``: instead, one whole ``sostiae-jax tune-batch`` process per checkout on the set's
@@ -28,6 +29,7 @@ import argparse
 import csv
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -50,11 +52,12 @@ options = sj.TuneOptions(chunk_size=int(sys.argv[7])) if int(sys.argv[7]) else N
 c0 = time.process_time(); t0 = time.perf_counter()
 r = sj.tune_cases(cases, options)
 first = time.perf_counter() - t0; first_cpu = time.process_time() - c0
-second = float("nan")
-if sys.argv[4] == "twice":
-    t0 = time.perf_counter(); r = sj.tune_cases(cases, options); second = time.perf_counter() - t0
+warm = []
+for _ in range(int(sys.argv[4])):
+    t0 = time.perf_counter(); r = sj.tune_cases(cases, options)
+    warm.append(time.perf_counter() - t0)
 print(json.dumps({"checkout": sys.argv[1], "module": sj.__file__, "first_s": first,
-                  "first_cpu_s": first_cpu, "second_s": second,
+                  "first_cpu_s": first_cpu, "warm_s": warm,
                   "sum_objective": float(sum(x.objective for x in r))}))
 """
 
@@ -65,6 +68,9 @@ def main() -> None:
     parser.add_argument("--cases", type=int, default=0, help="cases, repeated (default: the set)")
     parser.add_argument("--set", default="a", choices=["a", "b"], help="throughput.py's set")
     parser.add_argument("--once", action="store_true", help="only the first call")
+    parser.add_argument(
+        "--calls", type=int, default=1, help="warm calls after the first (default 1)"
+    )
     parser.add_argument("--cache", default="", help="a persistent compile cache per checkout")
     parser.add_argument("--chunk-size", type=int, default=0, help="TuneOptions.chunk_size")
     parser.add_argument(
@@ -88,7 +94,7 @@ def main() -> None:
                 path,
                 cache,
                 str(args.cases),
-                "once" if args.once else "twice",
+                "0" if args.once else str(max(1, args.calls)),
                 args.set,
                 os.path.dirname(os.path.abspath(__file__)),
                 str(args.chunk_size),
@@ -108,14 +114,16 @@ def main() -> None:
         + (f", chunk_size {args.chunk_size}" if args.chunk_size else "")
     )
     print(
-        "\n| checkout | first call s | first call CPU s (cores) | second call s "
+        "\n| checkout | first call s | first call CPU s (cores) | warm calls s (min / median) "
         "| sum of objectives |\n|---|---|---|---|---|"
     )
     for row in rows:
         cpu = row.get("first_cpu_s", float("nan"))
+        warm = row["warm_s"]
+        timed = f"{min(warm):.2f} / {statistics.median(warm):.2f}" if warm else "-"
         print(
             f"| {row['checkout']} | {row['first_s']:.1f} | {cpu:.1f} ({cpu / row['first_s']:.2f}) "
-            f"| {row['second_s']:.2f} | {row['sum_objective']:.6f} |"
+            f"| {timed} | {row['sum_objective']:.6f} |"
         )
 
 
