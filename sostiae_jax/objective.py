@@ -184,33 +184,20 @@ def _blocks(arrays: GridArrays, theta, spec: KernelSpec):
     groups, count = theta.shape[:2]
     lanes = _tile(arrays.lanes, groups)
     gains = (theta * arrays.scale[None]).reshape(groups * count, 3)
-    blocks, ok, _ = _gain_blocks(arrays, lanes, gains, spec, groups)
-    return blocks, ok
-
-
-def _gain_blocks(
-    arrays: GridArrays, lanes: LaneArrays, gains, spec: KernelSpec, groups: int, runs=False
-):
-    """:func:`_blocks` at absolute gains ``(G L, 3)`` of ``lanes`` (``arrays.lanes`` tiled
-    ``G`` times): ``(blocks, ok, runs)``. With ``runs``, the setpoint run with ``u`` and the
-    load run are simulated whatever ``spec`` asks, and ``runs`` is ``(y, u)``, each ``(N+1,
-    2 G L)``: the setpoint run's lanes, then the load run's, as the kernel gives them (not
-    clipped, not copied into slices); else ``None``."""
-    lane_count = gains.shape[0]
-    count = lane_count // groups
-    setpoint = jnp.broadcast_to(jnp.array([1.0, 0.0]), (lane_count, 2))
-    if spec.use_load or runs:
+    setpoint = jnp.broadcast_to(jnp.array([1.0, 0.0]), (groups * count, 2))
+    if spec.use_load:
         run_lanes, run_gains = _tile(lanes, 2), jnp.concatenate([gains, gains])
         exo = jnp.concatenate([setpoint, setpoint[:, ::-1]])
     else:
         run_lanes, run_gains, exo = lanes, gains, setpoint
-    raw, u, ok = responses(run_lanes, run_gains, exo, spec, spec.use_u or runs)
-    steps = spec.n_steps + 1
-    y_setpoint = jnp.clip(raw[:, :lane_count], -Y_CLIP, Y_CLIP).reshape(steps, groups, count)
+    y, u, ok = responses(run_lanes, run_gains, exo, spec, spec.use_u)
+    y = jnp.clip(y, -Y_CLIP, Y_CLIP)
+    steps, lane_count = spec.n_steps + 1, groups * count
+    y_setpoint = y[:, :lane_count].reshape(steps, groups, count)
     ok = ok[:lane_count].reshape(groups, count) & jnp.all(jnp.isfinite(y_setpoint), axis=0)
     blocks = {"criterion": arrays.target.T[:, None, :] - y_setpoint}
     if spec.use_load:
-        y_load = jnp.clip(raw[:, lane_count:], -Y_CLIP, Y_CLIP).reshape(steps, groups, count)
+        y_load = y[:, lane_count:].reshape(steps, groups, count)
         ok = ok & jnp.all(jnp.isfinite(y_load), axis=0)
         blocks["load"] = y_load
     if spec.use_u:
@@ -235,9 +222,7 @@ def _gain_blocks(
         limit = jnp.tile(arrays.noise_max, groups)
         excess = jnp.maximum(gain / jnp.where(limit > 0, limit, 1.0) - 1.0, 0.0)
         blocks["noise"] = jnp.where(limit > 0, excess, 0.0).reshape(1, groups, count)
-    if not runs:
-        return blocks, ok, None
-    return blocks, ok, (raw, u)
+    return blocks, ok
 
 
 def block_weights(arrays: GridArrays, spec: KernelSpec, xp=jnp):
@@ -415,17 +400,11 @@ def model_weights(arrays: GridArrays, spec: KernelSpec, strides: np.ndarray, len
 
 @jit(static_argnames=("spec",))
 def simulate_runs(arrays: GridArrays, gains, spec: KernelSpec):
-    """The responses every result reports and the objective, for absolute gains ``(P L, 3)``
-    (``P`` points of the batch's ``L`` lanes, point after point): ``(y, u, f)``, ``y`` and
-    ``u`` ``(N+1, 2 P L)``, the lanes after the setpoint step and then after the load step (the
-    host slices them; copied into slices here they cost more than the simulation), and the
-    objective ``(P L,)`` as :func:`objective` computes it (``inf`` where it is not finite).
-
-    One program for both: the search ranks its candidates on the reporting grid with it
-    (:func:`sostiae_jax.search.objective_values`) and the report takes the responses at the
-    chosen gains, so that a cold process compiles one program fewer per chunk."""
-    points = gains.shape[0] // arrays.scale.shape[0]
-    tiled = _tile(arrays, points) if points > 1 else arrays
-    blocks, ok, runs = _gain_blocks(tiled, tiled.lanes, gains, spec, 1, runs=True)
-    f = _total(blocks, block_weights(tiled, spec), ok)
-    return (*runs, f.reshape(-1))
+    """The responses every result reports, for absolute gains ``(L, 3)``: ``y`` and ``u`` after
+    the setpoint step and ``y`` after the load step, each ``(N+1, L)``."""
+    count = gains.shape[0]
+    lanes = _tile(arrays.lanes, 2)
+    setpoint = jnp.broadcast_to(jnp.array([1.0, 0.0]), (count, 2))
+    exo = jnp.concatenate([setpoint, setpoint[:, ::-1]])
+    y, u, _ = responses(lanes, jnp.concatenate([gains, gains]), exo, spec, True)
+    return y[:, :count], u[:, :count], y[:, count:]

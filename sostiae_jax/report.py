@@ -24,7 +24,7 @@ from .controller import ControllerLaw, frequency_response, high_frequency_gain
 from .interrupt import check
 from .objective import simulate_runs
 from .result import BatchResult, RobustResult, Status, TuneResult
-from .search import SearchOutcome, report_points
+from .search import SearchOutcome
 from .stability import lanes_poles, loop_batch, stability_margin
 
 __all__ = ["report_chunk", "report_warm_ups", "criterion_value", "LIMIT_TOLERANCE"]
@@ -243,17 +243,14 @@ def _runs_arguments(group: Group, gains: np.ndarray) -> tuple:
     """The arguments of :func:`~sostiae_jax.objective.simulate_runs` for ``group``'s lanes
     at absolute ``gains`` ``(lanes, 3)``."""
     batch = group.report
-    gains = np.tile(gains, (report_points(gains.shape[0]), 1))  # the ranking's shape
-    return batch.arrays, _put(gains), batch.spec
+    spec = batch.spec._replace(use_load=False, use_u=False, use_freq=False, use_noise=False)
+    return batch.arrays, _put(gains), spec
 
 
 def _group_runs(group: Group, gains: np.ndarray):
     check()
-    y, u, _ = simulate_runs(*_runs_arguments(group, gains))
-    lanes = gains.shape[0]
-    runs = report_points(lanes) * lanes  # the setpoint run's lanes, then the load run's
-    y = np.asarray(y)
-    return y[:, :lanes], np.asarray(u)[:, :lanes], y[:, runs : runs + lanes]
+    y, u, y_load = simulate_runs(*_runs_arguments(group, gains))
+    return np.asarray(y), np.asarray(u), np.asarray(y_load)
 
 
 def report_warm_ups(chunk: Chunk) -> list[Callable[[], None]]:

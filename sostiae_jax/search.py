@@ -40,7 +40,7 @@ from .batching import Chunk, Group, _put
 from .case import TuneOptions
 from .gauss_newton import aggregate, gauss_newton_step, linearise_step, projected_gauss_newton
 from .interrupt import check
-from .objective import linearise, objective, simulate_runs
+from .objective import linearise, objective
 from .stability import loop_batch, stability_margin
 
 __all__ = [
@@ -127,12 +127,7 @@ def _objective_blocks(chunk: Chunk, role: str, theta: np.ndarray):
 
 
 def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
-    """The (aggregate) objective of every problem at theta ``(G, P, 3)`` -> ``(G, P)``.
-
-    On the search grid in blocks of points (:func:`point_blocks`); on the reporting grid one
-    point per call of the report's own program (:func:`_report_values`)."""
-    if role == "report":
-        return _report_values(chunk, theta)
+    """The (aggregate) objective of every problem at theta ``(G, P, 3)`` -> ``(G, P)``."""
     points = theta.shape[0]
     values = []
     check()
@@ -146,50 +141,6 @@ def objective_values(chunk: Chunk, role: str, theta: np.ndarray) -> np.ndarray:
             value = np.concatenate(run_calls(calls, pool))[:points]
         values.append(value.reshape(-1))
     return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
-
-
-def _report_values(chunk: Chunk, theta: np.ndarray) -> np.ndarray:
-    """:func:`objective_values` on the reporting grid, by the program that simulates the
-    responses the report gives (:func:`~sostiae_jax.objective.simulate_runs`, with the shape
-    the report calls it with: :func:`report_points` points of the group's lanes per call, on
-    the tile threads): the ranking needs no program of its own, so a cold process compiles one
-    fewer per chunk (the setpoint run's objective is the same computation as
-    :func:`~sostiae_jax.objective.objective`'s; the load run and ``u`` that the report needs
-    come with it)."""
-    points = theta.shape[0]
-    values = []
-    check()
-    for group in chunk.groups:
-        batch = group.batch("report")
-        problems = _lane_problems(group)
-        per_call = report_points(problems.size)
-        calls = -(-points // per_call)
-        gains = theta[:, problems] * chunk.scale[problems][None]
-        gains = np.concatenate([gains, np.repeat(gains[-1:], calls * per_call - points, axis=0)])
-        blocks = gains.reshape(calls, per_call * problems.size, 3)
-        calls_ = [partial(_report_value, batch, block) for block in blocks]
-        with _tile_pool(len(calls_) > 1) as pool:
-            values.append(np.concatenate(run_calls(calls_, pool))[: points * problems.size])
-    return aggregate(np.concatenate(values), chunk.members(points)).reshape(points, chunk.size)
-
-
-def _report_value(batch, gains: np.ndarray) -> np.ndarray:
-    """The objective of ``batch``'s lanes (tiled) at absolute ``gains``, read back."""
-    check()
-    return np.asarray(simulate_runs(batch.arrays, _put(gains), batch.spec)[2])
-
-
-#: Points per call of the reporting grid's program (:func:`report_points`) for a group of at
-#: most :data:`WHOLE_LANES` lanes: such a small batch's simulation is bound by its sequential
-#: steps, not its lanes, so the ranking's three candidates (the default ``refine``) go in one
-#: call, and the report's call pads its one point to three.
-REPORT_POINTS = 3
-
-
-def report_points(lanes: int) -> int:
-    """Points per call of :func:`~sostiae_jax.objective.simulate_runs` for a group of
-    ``lanes`` lanes: one for a large group, :data:`REPORT_POINTS` for a small one."""
-    return 1 if lanes > WHOLE_LANES else REPORT_POINTS
 
 
 #: A chunk of single-lane problems with more lanes than this (points x problems) is evaluated
@@ -415,18 +366,18 @@ def later_warm_ups(chunk: Chunk, options: TuneOptions) -> list[Callable[[], None
     (``runner.COMPILE_AHEAD``). None for ``method="optax"``."""
     if options.method != "gauss-newton":
         return []
+    theta = np.zeros((min(options.refine, options.starts), chunk.size, 3))
     steps: list[Callable[[], None]] = [
-        partial(_warm_report_values, group.batch("report"), len(group.slots))
-        for group in chunk.groups
+        partial(_warm_objective, batch, blocks[0])
+        for batch, blocks in _objective_blocks(chunk, "report", theta)
     ]
     if options.polish_iterations > 0:
         steps.append(partial(_warm_refinement, chunk, "report", 1))
     return steps
 
 
-def _warm_report_values(batch, lanes: int) -> None:
-    gains = np.zeros((report_points(lanes) * lanes, 3))
-    simulate_runs.warm(batch.arrays, _put(gains), batch.spec)
+def _warm_objective(batch, theta: np.ndarray) -> None:
+    objective.warm(batch.arrays, _put(theta), batch.spec)
 
 
 def _warm_refinement(chunk: Chunk, role: str, points: int) -> None:

@@ -277,8 +277,8 @@ def test_warming_the_later_stages_readies_the_programs_they_call(monkeypatch, la
     for step in search_module.later_warm_ups(chunk, options) + report.report_warm_ups(chunk):
         step()
     ahead = set(warmed)
-    # (the ranking on the reporting grid runs the report's program, search._report_values)
     assert {name.rsplit(".", 1)[1] for name, _ in ahead} == {
+        "objective",
         "linearise" if layout == "robust" else "linearise_step",
         "simulate_runs",
     }
