@@ -1,6 +1,7 @@
 """One Gauss-Newton evaluation of each shape the search runs, timed alone (issue 15).
 
     python benchmarks/step_timing.py                       # this checkout, set (a)
+    python benchmarks/step_timing.py --programs --set b    # every program, set (b)
     PYTHONPATH=/tmp/other python benchmarks/step_timing.py # another checkout's package
 
 A first ``tune_cases`` call on set (a) of ``throughput.py`` records the arguments of every
@@ -17,7 +18,10 @@ lane: what sets the tile sizes. ``--screen 4 8 64`` times instead the objective 
 points of each chunk (``search.objective_values``, recorded in one call) on blocks of the first N
 points, with the time for all of them in such blocks: what sets ``search.OBJECTIVE_LANES``.
 ``--concurrent 1 2 4 6`` times N calls of each tile shape at once, dispatched from one thread
-and from ``search.TILE_THREADS`` threads: what sets ``search.TILE_THREADS``.
+and from ``search.TILE_THREADS`` threads: what sets ``search.TILE_THREADS``. ``--programs``
+times instead one call of every program the package runs (each of its jitted programs per
+distinct shape: the screen's and the ranking's objectives, the evaluations, the report's
+responses), as a second call meets them.
 """
 
 from __future__ import annotations
@@ -47,7 +51,13 @@ def main() -> None:
     parser.add_argument(
         "--concurrent", type=int, nargs="*", default=[], help="time N tile calls at once"
     )
+    parser.add_argument(
+        "--programs", action="store_true", help="time one call of every program, per shape"
+    )
     args = parser.parse_args()
+    if args.programs:
+        programs(args)
+        return
     if args.screen:
         screen(args)
         return
@@ -110,6 +120,44 @@ def record_evaluations(set_name: str, whole: bool = False) -> dict:
         search.linearise_step = original
         search.REFINE_TILE, search.POLISH_TILE, search.WHOLE_LANES = tiles
     return recorded
+
+
+def programs(args) -> None:
+    """One call of each of the package's programs per distinct shape, recorded in a first
+    ``tune_cases`` call on the set and timed alone."""
+    import jax
+    import throughput
+
+    import sostiae_jax as sj
+    from sostiae_jax import _setup
+
+    recorded: dict = {}
+    original = _setup._Program.__call__
+
+    def recording(self, *call_args, **kwargs):
+        leaves = jax.tree_util.tree_leaves((call_args, kwargs))
+        if not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):  # not inside a trace
+            shapes = tuple(tuple(np.shape(leaf)) for leaf in call_args[1:2])
+            key = (self._name.rsplit(".", 1)[1], shapes, repr(sorted(kwargs.items())))
+            recorded.setdefault(key, (self, call_args, kwargs))
+        return original(self, *call_args, **kwargs)
+
+    _setup._Program.__call__ = recording
+    try:
+        sj.tune_cases(throughput._cases(throughput.SETS[args.set][1]()))
+    finally:
+        _setup._Program.__call__ = original
+    print(
+        f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M %Z')}; "
+        f"set ({args.set}); package at {os.path.dirname(sj.__file__)}\n"
+    )
+    print("| program | second argument's shape | keywords | ms min / median |\n|---|---|---|---|")
+    for (name, shapes, keywords), (program, call_args, kwargs) in sorted(recorded.items()):
+        times = _timed(functools.partial(program, *call_args, **kwargs), args.calls)
+        print(
+            f"| {name} | {shapes[0] if shapes else ''} | {keywords} | "
+            f"{1e3 * min(times):.2f} / {1e3 * np.median(times):.2f} |"
+        )
 
 
 def _timed(call, calls: int) -> list[float]:
