@@ -36,6 +36,7 @@ __all__ = [
     "delay_response_lanes",
     "TAYLOR_NORM",
     "MAX_DELAY_BLOCK",
+    "IN_LOOP_VALUES",
 ]
 
 #: Lanes are scaled by 2^-s until their 1-norm is at most this before the Taylor polynomial.
@@ -108,6 +109,14 @@ def expm_lanes(x: jax.Array, max_squarings: int = 60) -> tuple[jax.Array, jax.Ar
     return result, ok
 
 
+#: :func:`continuous_response_lanes` computes the responses inside its recursion's loop when
+#: they hold at most this many values (samples x outputs x lanes), else after it from the
+#: blocks' first states. In the loop, the responses are stored once and every consumer reads
+#: them; after it, XLA fuses their computation into each consumer, which beats storing them
+#: only for large batches with one or two consumers (measured, ``benchmarks/README.md``).
+IN_LOOP_VALUES = 2**20
+
+
 def default_block(n_steps: int) -> int:
     """Samples per block of the recursion: short blocks for short grids (measured, see
     ``benchmarks/README.md``)."""
@@ -148,7 +157,8 @@ def continuous_response_lanes(
       block: samples per block of the recursion (a power of two; default
         :func:`default_block`), as in :func:`sostiae_jax.simulate.continuous_response`.
 
-    Returns ``(y (n_steps+1, B), u (n_steps+1, B) or None, ok (B,))``.
+    Returns ``(y (n_steps+1, B), u (n_steps+1, B) or None, ok (B,))``: the same values whether
+    they are computed inside the recursion's loop or after it (:data:`IN_LOOP_VALUES`).
     """
     block = default_block(n_steps) if block is None else block
     m, x0, out = jax.vmap(_augmented, out_axes=-1)(lanes, gains, exo)
@@ -173,15 +183,32 @@ def continuous_response_lanes(
     constant = jnp.cumsum(per_row, axis=0) - per_row + out[None, :, ns]
     n_blocks = -(-(n_steps + 1) // block)
 
-    def body(x, _):
-        return jnp.clip(_mv(step_a, x) + step_b, -STATE_CLIP, STATE_CLIP), x
+    def block_values(x):  # (block, outputs, B): the block's outputs from its first state
+        values = x[..., None, None, 0, :] * rows[:, :, 0, :]
+        for k in range(1, ns):
+            values = values + x[..., None, None, k, :] * rows[:, :, k, :]
+        return values + constant
 
-    _, starts = jax.lax.scan(body, x0, None, length=n_blocks)  # (n_blocks, ns, B)
-    values = starts[:, None, None, 0, :] * rows[None, :, :, 0, :]
-    for k in range(1, ns):
-        values = values + starts[:, None, None, k, :] * rows[None, :, :, k, :]
-    values = (values + constant[None]).reshape(n_blocks * block, out.shape[0], -1)
-    # materialise the responses once: every consumer (criterion, model, Jacobian) reads them
+    def advance(x):
+        return jnp.clip(_mv(step_a, x) + step_b, -STATE_CLIP, STATE_CLIP)
+
+    if n_blocks * block * out.shape[0] * x0.shape[-1] <= IN_LOOP_VALUES:
+        # each block's outputs computed in the loop, as its state is reached: a loop's outputs
+        # are stored, so the consumers (criterion, model rows, Jacobian) read them instead of
+        # each computing them again in its own fusion
+        def body(x, _):
+            values = block_values(x)
+            return advance(x), tuple(values[:, o] for o in range(values.shape[1]))
+
+        _, columns = jax.lax.scan(body, x0, None, length=n_blocks)  # (n_blocks, block, B) each
+        y, *u = (c.reshape(n_blocks * block, -1)[: n_steps + 1] for c in columns)
+        return y, (u[0] if with_u else None), ok
+
+    def step(x, _):
+        return advance(x), x
+
+    _, starts = jax.lax.scan(step, x0, None, length=n_blocks)  # (n_blocks, ns, B)
+    values = block_values(starts).reshape(n_blocks * block, out.shape[0], -1)
     values = jax.lax.optimization_barrier(values[: n_steps + 1])
     return values[:, 0], (values[:, 1] if with_u else None), ok
 

@@ -122,6 +122,28 @@ def test_y_alone_without_u_matches_python_control(batch):
         np.testing.assert_allclose(np.asarray(y)[:, k], y_expected, atol=1e-9, err_msg=case[0])
 
 
+@pytest.mark.parametrize("with_u", [True, False])
+def test_responses_in_the_loop_and_after_it_are_the_same(batch, monkeypatch, with_u):
+    # lanes.IN_LOOP_VALUES picks where the responses are computed (read while tracing): the
+    # same products in the same order either way, so every value is bit-identical
+    arrays, gains, exo = batch
+
+    def run():
+        kernel = functools.partial(
+            lanes.continuous_response_lanes, n_steps=N_STEPS, with_u=with_u, block=32
+        )
+        outputs = jax.jit(kernel)(arrays, jnp.asarray(gains), exo)
+        return [np.asarray(x) for x in outputs if x is not None]
+
+    monkeypatch.setattr(lanes, "IN_LOOP_VALUES", 2**62)
+    inside = run()
+    monkeypatch.setattr(lanes, "IN_LOOP_VALUES", 0)
+    after = run()
+    assert len(inside) == len(after) == (3 if with_u else 2)
+    for got, expected in zip(inside, after, strict=True):
+        np.testing.assert_array_equal(got, expected)
+
+
 def test_default_block():
     assert lanes.default_block(1024) == 4 and lanes.default_block(1025) == 32
 
