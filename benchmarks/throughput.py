@@ -362,7 +362,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sets", nargs="*", default=["a", "b"], choices=sorted(SETS))
     parser.add_argument("--sizes", type=int, nargs="*", default=[4096, 16384])
-    parser.add_argument("--json", default="benchmarks/throughput.json")
+    parser.add_argument(
+        "--json",
+        default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "throughput.json"),
+        help="where the report goes (default: throughput.json beside this script)",
+    )
     parser.add_argument(
         "--cold-runs", type=int, default=3, help="cold processes per set (median; default 3)"
     )
@@ -396,9 +400,9 @@ def main() -> None:
             check=True,
         )
         report["scaling"].append(json.loads(run.stdout.strip().splitlines()[-1]))
+    _print(report)  # first: a report that cannot be written is still on the screen
     with open(args.json, "w") as stream:
         json.dump(report, stream, indent=2)
-    _print(report)
 
 
 if __name__ == "__main__":
