@@ -20,7 +20,8 @@ Set (a) uses only ``make_case`` and ``tune_cases``, which every version has.
 ``--process``: instead, one whole ``sostiae-jax tune-batch`` process per checkout on the set's
 CSV, timed from the outside as ``throughput.py`` times its cold process (interpreter start,
 import, compiles, the CSV out), each with an empty compile cache of its own (JAX's cache and
-the program store); the sum of the objectives is read from the CSV it writes.
+the program store), then one more with the caches it left (warm); the sum of the objectives is
+read from the CSV they write.
 """
 
 from __future__ import annotations
@@ -136,8 +137,11 @@ def _processes(args: argparse.Namespace) -> None:
     path = os.path.join(work, "cases.csv")
     rows = SETS[args.set][1]()
     write_csv((rows * (args.cases // len(rows) + 1))[: args.cases] if args.cases else rows, path)
-    print(f"set ({args.set}), {path}: cold tune-batch processes\n")
-    print("| checkout | package run | process s | sum of objectives |\n|---|---|---|---|")
+    print(f"set ({args.set}), {path}: tune-batch processes, cold then warm\n")
+    print(
+        "| checkout | package run | cold process s | warm process s | sum of objectives |\n"
+        "|---|---|---|---|---|"
+    )
     saved = os.environ.get("PYTHONPATH"), os.getcwd()
     os.chdir(work)  # `python -m` puts the working directory first on the path
     try:
@@ -151,9 +155,12 @@ def _processes(args: argparse.Namespace) -> None:
             ).stdout.strip()
             cache = os.path.join(work, f"cache-{n}")  # empty: JAX's cache and the program store
             seconds = whole_process(path, cache)
+            warm = whole_process(path, cache)  # with the caches the cold one left
             with open(path + ".out.csv", newline="") as file:
                 total = sum(float(row["objective"]) for row in csv.DictReader(file))
-            print(f"| {checkout} | {where} | {seconds:.1f} | {total:.6f} |", flush=True)
+            print(
+                f"| {checkout} | {where} | {seconds:.1f} | {warm:.2f} | {total:.6f} |", flush=True
+            )
     finally:
         os.chdir(saved[1])
         if saved[0] is None:
