@@ -112,8 +112,9 @@ def expm_lanes(x: jax.Array, max_squarings: int = 60) -> tuple[jax.Array, jax.Ar
 #: :func:`continuous_response_lanes` computes the responses inside its recursion's loop when
 #: they hold at most this many values (samples x outputs x lanes), else after it from the
 #: blocks' first states. In the loop, the responses are stored once and every consumer reads
-#: them; after it, XLA fuses their computation into each consumer, which beats storing them
-#: only for large batches with one or two consumers (measured, ``benchmarks/README.md``).
+#: them; after it, XLA fuses their computation into each consumer, which is the faster of the
+#: two only for large batches with one or two consumers: the ranking's objective and the
+#: report's responses on the reporting grid (measured, ``benchmarks/README.md``).
 IN_LOOP_VALUES = 2**20
 
 
@@ -209,6 +210,8 @@ def continuous_response_lanes(
 
     _, starts = jax.lax.scan(step, x0, None, length=n_blocks)  # (n_blocks, ns, B)
     values = block_values(starts).reshape(n_blocks * block, out.shape[0], -1)
+    # (the program as it was before the loop's variant: in the compiled program, XLA's CPU
+    # fusion computes the responses in each consumer all the same)
     values = jax.lax.optimization_barrier(values[: n_steps + 1])
     return values[:, 0], (values[:, 1] if with_u else None), ok
 
