@@ -2,9 +2,9 @@
 
 A :class:`Plant` is the user-layer description of ``G(s) e^{-L s}``: a SISO, proper, finite,
 continuous-time transfer function with an optional input dead time ``L``. It is built once, in
-NumPy float64, and realised in state space (controllable form, then diagonally balanced with
-``scipy.linalg.matrix_balance`` so that high orders stay well conditioned). The jitted core only
-ever sees the realisation arrays.
+NumPy float64, and realised in state space (controllable form, then diagonally balanced as
+``scipy.linalg.matrix_balance`` balances, so that high orders stay well conditioned). The jitted
+core only ever sees the realisation arrays.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -146,7 +147,8 @@ NUMERATOR_ZERO = 1e-14
 def _realise(num: np.ndarray, den: np.ndarray) -> Realisation:
     """A balanced realisation of ``num/den``: the controller canonical form of
     ``scipy.signal.tf2ss`` (the same matrices, built here: importing ``scipy.signal`` took
-    1.1-1.4 s of a command-line run), balanced by ``scipy.linalg.matrix_balance``."""
+    1.1-1.4 s of a command-line run), balanced as ``scipy.linalg.matrix_balance`` balances
+    (:func:`_balanced`)."""
     num = np.asarray(num, dtype=np.float64) / den[0]
     den = np.asarray(den, dtype=np.float64) / den[0]
     order = len(den) - 1
@@ -166,18 +168,66 @@ def _realise(num: np.ndarray, den: np.ndarray) -> Realisation:
 
 
 def _balance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: Any) -> Realisation:
-    import scipy.linalg
-
-    a_bal, scale = scipy.linalg.matrix_balance(a, permute=False, separate=True)
-    scale = np.asarray(scale[0], dtype=np.float64)
+    a = np.asarray(a, dtype=np.float64)
+    a_bal, factors = _balanced(a.shape[0], a.tobytes())
+    scale = np.asarray(factors, dtype=np.float64)
     b_bal = np.ravel(b) / scale
     c_bal = np.ravel(c) * scale
     return (
-        np.asarray(a_bal, dtype=np.float64),
+        np.array(a_bal, dtype=np.float64).reshape(a.shape),
         b_bal.astype(np.float64),
         c_bal.astype(np.float64),
         float(np.ravel(d)[0]),
     )
+
+
+_TINY = float(np.finfo(np.float64).tiny)
+_SAFE_MIN = _TINY / float(np.finfo(np.float64).eps)  # LAPACK's dlamch('S') / dlamch('P')
+_SAFE_MAX = 1.0 / _SAFE_MIN
+
+
+@lru_cache(maxsize=1024)
+def _balanced(order: int, data: bytes) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``scipy.linalg.matrix_balance(a, permute=False, separate=True)`` of the ``order x
+    order`` matrix ``a`` (row-major float64 ``data``): ``(balanced a, scale)``, flattened.
+
+    LAPACK's ``dgebal`` with ``job='S'`` (scaling only), step for step: for each row and
+    column in turn, powers of two that bring the row's and column's 2-norms within a factor
+    of two of each other, kept where they lower their sum by 5 % or more, sweeping until no
+    scaling changes. Written here because importing ``scipy.linalg`` costs a command-line run
+    0.15-0.2 s (the tests compare both, bit for bit, on thousands of matrices). Cached: a
+    design grid realises the same plant for each of its specs.
+    """
+    rows = np.frombuffer(data, dtype=np.float64).reshape(order, order).tolist()
+    scale = [1.0] * order
+    small, large = 2.0 * _SAFE_MIN, 1.0 / (2.0 * _SAFE_MIN)
+    changed = True
+    while changed:
+        changed = False
+        for i in range(order):
+            column = [row[i] for row in rows]
+            c, r = math.hypot(*column), math.hypot(*rows[i])
+            if c == 0.0 or r == 0.0:
+                continue
+            ca, ra = max(map(abs, column)), max(map(abs, rows[i]))
+            f, g, total = 1.0, r / 2.0, c + r
+            while c < g and max(f, c, ca) < large and min(r, g, ra) > small:
+                f, c, ca, r, g, ra = 2.0 * f, 2.0 * c, 2.0 * ca, r / 2.0, g / 2.0, ra / 2.0
+            g = c / 2.0
+            while g >= r and max(r, ra) < large and min(f, c, g, ca) > small:
+                f, c, g, ca, r, ra = f / 2.0, c / 2.0, g / 2.0, ca / 2.0, 2.0 * r, 2.0 * ra
+            if c + r >= 0.95 * total:
+                continue
+            if f < 1.0 and scale[i] < 1.0 and f * scale[i] <= _SAFE_MIN:
+                continue
+            if f > 1.0 and scale[i] > 1.0 and scale[i] >= _SAFE_MAX / f:
+                continue
+            scale[i] *= f
+            changed = True
+            rows[i] = [x / f for x in rows[i]]
+            for row in rows:
+                row[i] *= f
+    return tuple(x for row in rows for x in row), tuple(scale)
 
 
 def _from_coefficients(num: Any, den: Any, delay: float, name: str) -> Plant:

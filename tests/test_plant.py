@@ -84,3 +84,46 @@ def test_the_realisation_is_scipys_controller_canonical_form_balanced():
         np.testing.assert_array_equal(got[1], b[:, 0] / scale)
         np.testing.assert_array_equal(got[2], c[0] * scale)
         assert got[3] == d[0, 0]
+
+
+def test_the_balancing_is_scipys_matrix_balance_to_the_bit():
+    """``_balanced`` (LAPACK's dgebal scaling, written in Python so that a run need not import
+    scipy.linalg) against ``scipy.linalg.matrix_balance(permute=False, separate=True)`` on
+    companion matrices of polynomials with spread roots, integer and widely scaled
+    coefficients, general matrices with entries over eight decades, and zero rows/columns."""
+    import scipy.linalg
+
+    from sostiae_jax.plant import _balanced
+
+    rng = np.random.default_rng(5)
+
+    def companion(den):
+        den = np.asarray(den, dtype=float) / den[0]
+        a = np.zeros((den.size - 1, den.size - 1))
+        a[0] = -den[1:]
+        a[1:, :-1] = np.eye(den.size - 2)
+        return a
+
+    matrices = [companion(np.poly(-np.ones(k))) for k in range(1, 9)]
+    matrices.append(np.array([[0.0, 1.0], [0.0, 0.0]]))  # an integrator's zero column
+    for trial in range(4000):
+        order = int(rng.integers(1, 10))
+        kind = trial % 4
+        if kind == 0:
+            matrices.append(companion(np.poly(-np.exp(rng.uniform(-5, 5, order)))))
+        elif kind == 1:
+            matrices.append(companion(np.r_[1.0, rng.integers(0, 20, order)]))
+        elif kind == 2:
+            signs = rng.choice([-1.0, 1.0], order)
+            matrices.append(companion(np.r_[1.0, signs * 10.0 ** rng.uniform(-6, 6, order)]))
+        else:
+            spread = 10.0 ** rng.uniform(-4, 4, (order, order))
+            matrices.append(rng.normal(size=(order, order)) * spread)
+    moved = 0
+    for a in matrices:
+        expected, (scale, _) = scipy.linalg.matrix_balance(a, permute=False, separate=True)
+        got, got_scale = _balanced(a.shape[0], np.ascontiguousarray(a).tobytes())
+        np.testing.assert_array_equal(np.reshape(got, a.shape), expected)
+        np.testing.assert_array_equal(got_scale, scale)
+        moved += bool(np.any(scale != 1.0))
+    assert moved > len(matrices) // 4  # the comparison covers real rescalings
