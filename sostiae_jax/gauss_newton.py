@@ -146,7 +146,15 @@ def _lane_model(e, jac, weights, quadratic, d_lane):
 
 def _solve(hessian, gradient, free, xp=np):
     """The damped Newton step ``-H^-1 g`` per lane with held gains ``free = 0`` (``xp``:
-    NumPy on the host, ``jax.numpy`` in :func:`linearise_step`)."""
+    NumPy on the host, ``jax.numpy`` in :func:`linearise_step`).
+
+    The system is symmetric positive definite (a sum of ``w J' J``-like terms, damped, the held
+    gains' rows and columns replaced by the identity), so it is solved in closed form by
+    symmetric Gaussian elimination without pivoting (``L D L'``), which is stable for such a
+    system. ``jnp.linalg.solve`` would compile to LAPACK's ``getrf`` and ``trsm`` with a
+    permutation loop per lane, and jaxlib's LAPACK kernels import ``scipy.linalg`` (0.15-0.2
+    s of a process) at the first program that uses them.
+    """
     eye = xp.eye(3)
     diag = xp.einsum("...ii->...i", hessian)
     scale = xp.maximum(diag, 1e-12 * diag.max(axis=-1, keepdims=True) + 1e-300)
@@ -154,7 +162,20 @@ def _solve(hessian, gradient, free, xp=np):
     system = free[..., :, None] * system * free[..., None, :] + (1 - free)[..., :, None] * eye
     system = xp.where(xp.isfinite(system), system, 0.0) + 1e-300 * eye
     rhs = free * xp.where(xp.isfinite(gradient), gradient, 0.0)
-    return -xp.linalg.solve(system, rhs[..., None])[..., 0]
+    a00, a01, a02 = system[..., 0, 0], system[..., 0, 1], system[..., 0, 2]
+    a11, a12, a22 = system[..., 1, 1], system[..., 1, 2], system[..., 2, 2]
+    l10, l20 = a01 / a00, a02 / a00
+    s11 = a11 - l10 * a01
+    s12 = a12 - l10 * a02
+    l21 = s12 / s11
+    s22 = a22 - l20 * a02 - l21 * s12
+    y0 = rhs[..., 0]
+    y1 = rhs[..., 1] - l10 * y0
+    y2 = rhs[..., 2] - l20 * y0 - l21 * y1
+    x2 = y2 / s22
+    x1 = (y1 - s12 * x2) / s11
+    x0 = (y0 - a01 * x1 - a02 * x2) / a00
+    return -xp.stack([x0, x1, x2], axis=-1)
 
 
 #: :func:`_solve` in ``jax.numpy``. The device steps' small helpers are jitted with

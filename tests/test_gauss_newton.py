@@ -393,3 +393,58 @@ def test_the_segment_model_of_a_single_row_is_zero():
     )
     assert hessian.shape == (6, 2) and correction.shape == (2, 1)
     assert not np.any(np.asarray(hessian)) and not np.any(np.asarray(correction))
+
+
+def test_the_closed_form_solve_is_the_damped_systems_solution():
+    """``_solve`` (symmetric elimination without pivoting, in closed form) against
+    ``np.linalg.solve`` (LU with pivoting) on the damped system it describes: symmetric
+    positive semidefinite Hessians from well to badly conditioned (1e-10 of the largest
+    eigenvalue), zero rows, held gains (``free = 0``: that gain's step is 0) and non-finite
+    entries (taken as 0), in NumPy and in ``jax.numpy``."""
+    import jax.numpy as jnp
+
+    from sostiae_jax.gauss_newton import DAMPING, _solve, _solve_device
+
+    rng = np.random.default_rng(11)
+    count = 400
+    basis = np.linalg.qr(rng.normal(size=(count, 3, 3)))[0]
+    spread = 10.0 ** rng.uniform(-10, 0, size=(count, 3)) * 10.0 ** rng.uniform(-6, 6, (count, 1))
+    hessian = np.einsum("kij,kj,klj->kil", basis, spread, basis)
+    hessian[:20] = 0.0  # no curvature at all (a lane whose rows all have zero weight)
+    hessian[20:40, 1, :] = hessian[20:40, :, 1] = 0.0  # a gain that moves nothing
+    gradient = rng.normal(size=(count, 3)) * 10.0 ** rng.uniform(-3, 3, (count, 1))
+    free = (rng.uniform(size=(count, 3)) > 0.2).astype(float)
+    hessian[40, 0, 0] = np.inf  # cleaned to 0, as the LU path cleans it
+    gradient[41, 2] = np.nan
+
+    diag = np.einsum("...ii->...i", hessian)
+    scale = np.maximum(diag, 1e-12 * diag.max(axis=-1, keepdims=True) + 1e-300)
+    eye = np.eye(3)
+    with np.errstate(invalid="ignore"):
+        system = hessian + DAMPING * scale[..., :, None] * eye
+    system = free[..., :, None] * system * free[..., None, :] + (1 - free)[..., :, None] * eye
+    system = np.where(np.isfinite(system), system, 0.0) + 1e-300 * eye
+    rhs = free * np.where(np.isfinite(gradient), gradient, 0.0)
+    expected = -np.linalg.solve(system, rhs[..., None])[..., 0]
+
+    with np.errstate(invalid="ignore", over="ignore"):
+        got = _solve(hessian, gradient, free)
+    device = np.asarray(
+        _solve_device(jnp.asarray(hessian), jnp.asarray(gradient), jnp.asarray(free))
+    )
+    assert np.all(got[free == 0] == 0.0)
+    finite = np.all(np.isfinite(expected), axis=1)
+    # the residual of the system, relative to its scale: elimination is backward stable for
+    # a symmetric positive definite system, whatever its condition
+    for solution in (got, device):
+        assert np.array_equal(np.all(np.isfinite(solution), axis=1), finite)
+        residual = np.einsum("kij,kj->ki", system, -solution[finite]) - rhs[finite]
+        size = np.einsum("kij,kj->ki", np.abs(system), np.abs(solution[finite])) + np.abs(
+            rhs[finite]
+        )
+        assert np.max(np.abs(residual) / np.maximum(size, 1e-300)) < 1e-13
+    # forward error: at most about the condition number times the rounding
+    well = finite & (np.linalg.cond(system) < 1e6)
+    assert np.sum(well) > count // 2
+    for solution in (got, device):
+        np.testing.assert_allclose(solution[well], expected[well], rtol=1e-8, atol=0)

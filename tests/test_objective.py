@@ -257,3 +257,42 @@ def test_model_chain_links_the_samples_of_each_time_block_only():
     chain = model_chain(spec, 2 * 5 + 2 * 3 + 1, 3)  # 5 samples x 2 time blocks, 3 frequencies
     expected = [True] * 4 + [False] + [True] * 4 + [False] * 7
     assert chain.tolist() == expected
+
+
+_NO_SCIPY = r"""
+import json, sys
+import jax.numpy as jnp
+import numpy as np
+import sostiae_jax as sj
+from sostiae_jax.batching import Problem, make_chunk, prepare
+from sostiae_jax.gauss_newton import linearise_step
+
+case = sj.make_case("1/(s+1)^3", 10.0, 10.0, "PID")
+item = prepare(Problem((case,)), sj.TuneOptions())
+batch = make_chunk([item], 1).groups[0].report
+args = (batch.arrays, jnp.asarray([[[0.9, 0.5, 0.0]]]), batch.spec, jnp.asarray(batch.weights))
+texts = [
+    linearise_step.lower(*args, None, item.lower[None], item.upper[None], newton=newton).as_text()
+    for newton in (False, True)
+]
+print(json.dumps({
+    "custom_calls": sum(text.count("custom_call") for text in texts),
+    "scipy": sorted(name for name in sys.modules if name.split(".")[0] == "scipy"),
+}))
+"""
+
+
+def test_the_search_needs_no_library_kernels_and_no_scipy():
+    """The plants' realisation and the Gauss-Newton steps' programs (the 3 x 3 solves in
+    closed form) call no LAPACK kernel: jaxlib's import them through ``scipy.linalg``, which
+    costs a command-line run 0.15-0.2 s. In a fresh process, nothing imports scipy."""
+    import json
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", _NO_SCIPY], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    found = json.loads(done.stdout.strip().splitlines()[-1])
+    assert found == {"custom_calls": 0, "scipy": []}
