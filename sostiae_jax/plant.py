@@ -169,6 +169,8 @@ def _realise(num: np.ndarray, den: np.ndarray) -> Realisation:
 
 def _balance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: Any) -> Realisation:
     a = np.asarray(a, dtype=np.float64)
+    if not np.all(np.isfinite(a)):  # (the balancing's sweeps would not end on a NaN)
+        raise ValueError("plant: the realisation's state matrix is not finite")
     a_bal, factors = _balanced(a.shape[0], a.tobytes())
     scale = np.asarray(factors, dtype=np.float64)
     b_bal = np.ravel(b) / scale
@@ -241,7 +243,13 @@ def _from_coefficients(num: Any, den: Any, delay: float, name: str) -> Plant:
     if len(den_arr) == 1:
         raise ValueError("plant: a static gain has no dynamics to tune against; add a pole")
     lead = den_arr[0]
-    num_arr, den_arr = num_arr / lead, den_arr / lead
+    with np.errstate(over="ignore"):
+        num_arr, den_arr = num_arr / lead, den_arr / lead
+    if not (np.all(np.isfinite(num_arr)) and np.all(np.isfinite(den_arr))):
+        raise ValueError(
+            f"plant: the coefficients overflow once divided by den's leading one ({lead:g}); "
+            "scale num and den so that it is nearer 1"
+        )
     a, b, c, d = _realise(num_arr, den_arr)
     return Plant(num_arr, den_arr, delay, a, b, c, d, name)
 

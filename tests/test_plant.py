@@ -41,6 +41,7 @@ def test_delay_adds_to_expression_delay():
         (([1], []), {}, "den: empty"),
         (([0, 0], [1, 1]), {}, "num: the polynomial is all zeros"),
         (([1], [1, float("nan")]), {}, "finite"),
+        (([1], [1e-300, 1e300, 1]), {}, "overflow"),
         (([1], [2]), {}, "static gain"),
         (([1], [1, 1]), {"delay": -1}, "delay"),
         (([1], [1, 1]), {"delay": float("inf")}, "delay"),
@@ -127,3 +128,13 @@ def test_the_balancing_is_scipys_matrix_balance_to_the_bit():
         np.testing.assert_array_equal(got_scale, scale)
         moved += bool(np.any(scale != 1.0))
     assert moved > len(matrices) // 4  # the comparison covers real rescalings
+
+
+def test_the_balancing_refuses_a_matrix_that_is_not_finite():
+    """Its sweeps would never end on a NaN (every comparison fails, so every row looks worth
+    scaling): the public paths check their coefficients first, and the balancing itself too."""
+    from sostiae_jax.plant import _balance
+
+    a = np.array([[-1.0, np.nan], [1.0, 0.0]])
+    with pytest.raises(ValueError, match="not finite"):
+        _balance(a, np.ones(2), np.ones(2), 0.0)
