@@ -46,27 +46,12 @@ def main() -> None:
     variants = [json.loads(text) for text in args.options]
     os.environ["SOSTIAE_JAX_CACHE_DIR"] = ""  # no store, no persistent cache
     import jax
-    import throughput
+    from step_timing import record_programs
 
     import sostiae_jax as sj
     from sostiae_jax import _setup
 
-    recorded: dict = {}
-    original = _setup._Program.__call__
-
-    def recording(self, *call_args, **kwargs):
-        leaves = jax.tree_util.tree_leaves((call_args, kwargs))
-        if not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):  # not inside a trace
-            shapes = tuple(tuple(np.shape(leaf)) for leaf in call_args[1:2])
-            key = (self._name.rsplit(".", 1)[1], shapes, repr(sorted(kwargs.items())))
-            recorded.setdefault(key, (self, call_args, kwargs))
-        return original(self, *call_args, **kwargs)
-
-    _setup._Program.__call__ = recording
-    try:
-        sj.tune_cases(throughput._cases(throughput.SETS[args.set][1]()))
-    finally:
-        _setup._Program.__call__ = original
+    recorded = record_programs(args.set)
     jax.config.update("jax_enable_compilation_cache", False)
     print(
         f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M %Z')}; "

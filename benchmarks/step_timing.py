@@ -122,9 +122,11 @@ def record_evaluations(set_name: str, whole: bool = False) -> dict:
     return recorded
 
 
-def programs(args) -> None:
-    """One call of each of the package's programs per distinct shape, recorded in a first
-    ``tune_cases`` call on the set and timed alone."""
+def record_programs(set_name: str) -> dict:
+    """``{(name, second argument's shape, keywords): (program, args, kwargs)}``: the first call
+    of each of the package's programs (``_setup._Program``, called from Python, not inside a
+    trace) per distinct shape in a ``tune_cases`` call on set ``set_name`` of
+    ``throughput.py``."""
     import jax
     import throughput
 
@@ -144,9 +146,18 @@ def programs(args) -> None:
 
     _setup._Program.__call__ = recording
     try:
-        sj.tune_cases(throughput._cases(throughput.SETS[args.set][1]()))
+        sj.tune_cases(throughput._cases(throughput.SETS[set_name][1]()))
     finally:
         _setup._Program.__call__ = original
+    return recorded
+
+
+def programs(args) -> None:
+    """One call of each of the package's programs per distinct shape, recorded in a first
+    ``tune_cases`` call on the set and timed alone."""
+    import sostiae_jax as sj
+
+    recorded = record_programs(args.set)
     print(
         f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M %Z')}; "
         f"set ({args.set}); package at {os.path.dirname(sj.__file__)}\n"
