@@ -152,7 +152,7 @@ def _solve(hessian, gradient, free, xp=np):
     gains' rows and columns replaced by the identity), so it is solved in closed form by
     symmetric Gaussian elimination without pivoting (``L D L'``), which is stable for such a
     system. ``jnp.linalg.solve`` would compile to LAPACK's ``getrf`` and ``trsm`` with a
-    permutation loop per lane, and jaxlib's LAPACK kernels import ``scipy.linalg`` (0.15-0.2
+    permutation loop per lane, and jaxlib's LAPACK kernels import ``scipy.linalg`` (0.12-0.19
     s of a process) at the first program that uses them.
     """
     eye = xp.eye(3)

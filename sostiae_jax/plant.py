@@ -197,7 +197,7 @@ def _balanced(order: int, data: bytes) -> tuple[tuple[float, ...], tuple[float, 
     column in turn, powers of two that bring the row's and column's 2-norms within a factor
     of two of each other, kept where they lower their sum by 5 % or more, sweeping until no
     scaling changes. Written here because importing ``scipy.linalg`` costs a command-line run
-    0.15-0.2 s (the tests compare both, bit for bit, on thousands of matrices). Cached: a
+    0.12-0.19 s (the tests compare both, bit for bit, on thousands of matrices). Cached: a
     design grid realises the same plant for each of its specs.
     """
     rows = np.frombuffer(data, dtype=np.float64).reshape(order, order).tolist()

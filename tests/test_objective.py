@@ -285,7 +285,7 @@ print(json.dumps({
 def test_the_search_needs_no_library_kernels_and_no_scipy():
     """The plants' realisation and the Gauss-Newton steps' programs (the 3 x 3 solves in
     closed form) call no LAPACK kernel: jaxlib's import them through ``scipy.linalg``, which
-    costs a command-line run 0.15-0.2 s. In a fresh process, nothing imports scipy."""
+    costs a command-line run 0.12-0.19 s. In a fresh process, nothing imports scipy."""
     import json
     import subprocess
     import sys
