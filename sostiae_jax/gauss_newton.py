@@ -51,7 +51,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._setup import jit
-from .objective import TIME_BLOCKS, KernelSpec, Linearisation, block_names, linearise
+from .objective import (
+    TIME_BLOCKS,
+    KernelSpec,
+    Linearisation,
+    block_names,
+    linearisation,
+    linearise,
+    primal_objective,
+)
 
 __all__ = [
     "Members",
@@ -490,6 +498,7 @@ def linearise_step(
     upper,
     inner: int = INNER_ITERATIONS,
     newton: bool = False,
+    values_only=False,
 ):
     """The objective at theta ``(G, L, 3)`` and the Gauss-Newton step from there, in one
     jitted call (no residuals leave the device): ``(f (G L,), step (G L, 3))``.
@@ -498,9 +507,30 @@ def linearise_step(
     every row L1) are the model rows' ``(n, G L)``, ``lower`` and ``upper`` the bounds
     ``(G L, 3)``. ``newton``: the Newton step on the interpolated model (the polish, see the
     module docstring), else the IRLS step that :func:`gauss_newton_step` computes on the host.
+
+    ``values_only`` (a traced flag; on a grid with ``spec.model_steps`` and ``newton``: the
+    polish's program): the objective alone (:func:`~sostiae_jax.objective.objective`'s value),
+    with a zero step, in a branch of the same program that skips the model and the step, so
+    that the polish's program also ranks the candidates it is to polish and a cold process
+    compiles no objective program for that grid (``search.report_values``). Elsewhere it is
+    ignored; pass it always (or never) to a program, as a call with and one without it are
+    two programs.
     """
-    lin = linearise(arrays, theta, spec)
     flat = theta.reshape(-1, 3)
+    if newton and spec.model_steps:
+        f = primal_objective(arrays, theta, spec)
+
+        def full(_):
+            lin = linearisation(arrays, theta, spec, f)
+            chain = model_chain(spec, lin.r.shape[0], arrays.points.shape[1])
+            step = _device_step(lin, weights, quadratic, flat, lower, upper, inner, chain)
+            return lin.f.reshape(-1), step
+
+        def values(_):
+            return f.reshape(-1), jnp.zeros_like(flat)
+
+        return jax.lax.cond(values_only, values, full, None)
+    lin = linearise(arrays, theta, spec)
     chain = model_chain(spec, lin.r.shape[0], arrays.points.shape[1]) if newton else None
     step = _device_step(lin, weights, quadratic, flat, lower, upper, inner, chain)
     return lin.f.reshape(-1), step

@@ -113,8 +113,9 @@ def expm_lanes(x: jax.Array, max_squarings: int = 60) -> tuple[jax.Array, jax.Ar
 #: they hold at most this many values (samples x outputs x lanes), else after it from the
 #: blocks' first states. In the loop, the responses are stored once and every consumer reads
 #: them; after it, XLA fuses their computation into each consumer, which is the faster of the
-#: two only for large batches with one or two consumers: the ranking's objective and the
-#: report's responses on the reporting grid (measured, ``benchmarks/README.md``).
+#: two only for large batches with one or two consumers: the objective program on the
+#: reporting grid (the ranking of problems with members) and the report's responses
+#: (measured, ``benchmarks/README.md``).
 IN_LOOP_VALUES = 2**20
 
 

@@ -52,6 +52,8 @@ __all__ = [
     "objective",
     "lane_objective",
     "linearise",
+    "linearisation",
+    "primal_objective",
     "model_weights",
     "block_names",
     "responses",
@@ -322,17 +324,30 @@ def linearise(arrays: GridArrays, theta, spec: KernelSpec):
     coarse, ``f`` is exact. With ``spec.model_steps`` (the reporting grid of loops without
     dead time) the four points of the model are simulated on the model grid itself
     (:func:`_model_grid`, a fraction of the steps) and the primal once more on the full grid
-    for ``f``, and ``g`` is the forward-difference gradient of the model's objective; else
-    ``g`` is that of ``f`` and the model's rows are taken from the full responses.
+    for ``f`` (:func:`primal_objective`), and ``g`` is the forward-difference gradient of the
+    model's objective; else ``g`` is that of ``f`` and the model's rows are taken from the
+    full responses.
     """
+    f = primal_objective(arrays, theta, spec) if spec.model_steps else None
+    return linearisation(arrays, theta, spec, f)
+
+
+def primal_objective(arrays: GridArrays, theta, spec: KernelSpec):
+    """:func:`objective`'s value unjitted, for use inside a program (``(G, L)``)."""
+    blocks, ok = _blocks(arrays, theta, spec)
+    return _total(blocks, block_weights(arrays, spec), ok)
+
+
+def linearisation(arrays: GridArrays, theta, spec: KernelSpec, f=None):
+    """:func:`linearise` unjitted, for use inside a program; with ``spec.model_steps``,
+    ``f (G, L)`` is the objective at theta (:func:`primal_objective`), which this does not
+    compute again."""
     groups, count = theta.shape[:2]
     step = FD_STEP * jnp.maximum(1.0, jnp.abs(theta))
     eye = jnp.eye(3, dtype=theta.dtype)
     points = jnp.concatenate([theta] + [theta + step * eye[i] for i in range(3)])
     inv_step = 1.0 / jnp.moveaxis(step, -1, 0)  # (3, G, L)
     if spec.model_steps:
-        primal, primal_ok = _blocks(arrays, theta, spec)
-        f = _total(primal, block_weights(arrays, spec), primal_ok)
         model_arrays, model_spec = _model_grid(arrays, spec)
         blocks, ok = _blocks(model_arrays, points, model_spec)
         values = _total(blocks, block_weights(model_arrays, model_spec), ok)

@@ -8,8 +8,8 @@ Per problem (``P`` of a chunk, each one or more lanes):
    ``refine - 1`` best others, on the search grid;
 3. *rank on the grid that decides*: the refined candidates are evaluated on the reporting grid,
    where every figure is reported, so that a basin that only looks best on the coarse grid does
-   not win; the best candidate whose closed loop is stable (every member's) is kept
-   (:mod:`sostiae_jax.stability`);
+   not win (by the polish's own program where it can, :func:`report_values`); the best
+   candidate whose closed loop is stable (every member's) is kept (:mod:`sostiae_jax.stability`);
 4. *hop* (problems whose objective is known to have narrow or run-away basins only, see
    :attr:`sostiae_jax.batching.Prepared.hard`: right-half-plane poles or zeros, a lightly damped
    pair, a 2-DOF controller): basins that no screened start falls into (an unstable FOPDT: a second
@@ -49,6 +49,8 @@ __all__ = [
     "objective_values",
     "point_blocks",
     "refine",
+    "polish_ranks",
+    "report_values",
     "pack_tiles",
     "stable_candidates",
     "search_chunk",
@@ -205,11 +207,17 @@ def pack_tiles(live: np.ndarray, size: int) -> np.ndarray:
 class _Tile:
     """Some lanes (flattened ``(point, problem)`` indices) of a single-group chunk, with their
     arrays and bounds gathered (on the host: an eager gather would compile per leaf) and placed
-    in one transfer."""
+    in one transfer. Those depend only on the lanes' problems: with a ``cache`` (a dict), a
+    tile of the same problems in the same order reuses the placed arrays (a tile of the
+    reporting grid takes 3-4 ms to gather and place)."""
 
-    def __init__(self, batch, lanes: np.ndarray, problems: int, lower, upper):
+    def __init__(self, batch, lanes: np.ndarray, problems: int, lower, upper, cache=None):
         self.lanes = lanes
         owner = lanes % problems  # the problem of each lane
+        key = owner.tobytes()
+        if cache is not None and key in cache:
+            self.arrays, self.weights, self.quadratic, self.lower, self.upper = cache[key]
+            return
         host = (
             jax.tree_util.tree_map(lambda leaf: np.asarray(leaf)[owner], batch.arrays),
             batch.weights[:, owner],
@@ -217,7 +225,10 @@ class _Tile:
             lower[lanes],
             upper[lanes],
         )
-        self.arrays, self.weights, self.quadratic, self.lower, self.upper = jax.device_put(host)
+        placed = jax.device_put(host)
+        self.arrays, self.weights, self.quadratic, self.lower, self.upper = placed
+        if cache is not None:
+            cache[key] = placed
 
 
 class _Refinement:
@@ -225,8 +236,9 @@ class _Refinement:
     ``role`` grid: one jitted call for a chunk of single-lane problems, in tiles for one longer
     than a tile, per group with the step on the host for several-member problems."""
 
-    def __init__(self, chunk: Chunk, role: str, points: int):
+    def __init__(self, chunk: Chunk, role: str, points: int, tiles: dict | None = None):
         self.chunk, self.role, self.points = chunk, role, points
+        self.tile_cache = tiles  # placed tiles shared with the chunk's other evaluations
         self.members = chunk.members(points)
         self.lower = np.tile(chunk.lower, (points, 1))
         self.upper = np.tile(chunk.upper, (points, 1))
@@ -257,6 +269,13 @@ class _Refinement:
         weights, quadratic = self.device_weights, self.device_quadratic
         return (batch.arrays, theta, batch.spec, weights, quadratic, self.lower, self.upper)
 
+    def _keywords(self, values_only: bool) -> dict:
+        """The keywords of :func:`linearise_step` (``values_only`` always passed on the
+        reporting grid, so that both uses meet one program)."""
+        if not self.newton:
+            return {"newton": False}
+        return {"newton": True, "values_only": np.bool_(values_only)}
+
     def _tile(self, tile: _Tile, flat: np.ndarray) -> tuple:
         """The arguments of :func:`linearise_step` for ``tile`` at ``flat``."""
         spec = self.chunk.groups[0].batch(self.role).spec
@@ -271,33 +290,38 @@ class _Refinement:
             lane_theta = _put(current[:, _lane_problems(group)])
             yield (batch.arrays, lane_theta, batch.spec), weights, quadratic
 
-    def evaluate(self, flat: np.ndarray, active: np.ndarray):
-        """``(f, step)`` at ``flat`` ``(G P, 3)`` (see :func:`projected_gauss_newton`)."""
+    def evaluate(self, flat: np.ndarray, active: np.ndarray, values_only: bool = False):
+        """``(f, step)`` at ``flat`` ``(G P, 3)`` (see :func:`projected_gauss_newton`);
+        ``values_only``: ``f`` alone (a zero step), by the same program (single-lane problems
+        on the reporting grid, see :func:`report_values`)."""
         check()
         if self.in_tiles:
-            return self._evaluate_tiles(flat, active)
+            return self._evaluate_tiles(flat, active, values_only)
         if self.members is None:
-            f, step = linearise_step(*self._whole(flat), newton=self.newton)
+            keywords = self._keywords(values_only)
+            f, step = linearise_step(*self._whole(flat), **keywords)
             return np.asarray(f), np.asarray(step)
         models = [(linearise(*args), w, q) for args, w, q in self._groups(flat)]
         f_lanes = np.concatenate([np.asarray(lin.f).reshape(-1) for lin, _, _ in models])
         step = gauss_newton_step(models, flat, self.lower, self.upper, self.members)
         return aggregate(f_lanes, self.members), step
 
-    def _evaluate_tiles(self, flat: np.ndarray, active: np.ndarray):
+    def _evaluate_tiles(self, flat: np.ndarray, active: np.ndarray, values_only: bool):
         live = np.nonzero(active)[0]
         size, tiles = self.size, self.tiles
         touched = [tile for tile in tiles if active[tile.lanes].any()]
         if not tiles or len(touched) > -(-live.size // size):  # (re)pack the active lanes
             batch = self.chunk.groups[0].batch(self.role)
+            cache = None if tiles else self.tile_cache  # (a first packing's tiles only)
             tiles[:] = [
-                _Tile(batch, lanes, self.chunk.size, self.lower, self.upper)
+                _Tile(batch, lanes, self.chunk.size, self.lower, self.upper, cache)
                 for lanes in pack_tiles(live, size)
             ]
             touched = list(tiles)
+        keywords = self._keywords(values_only)
 
         def evaluate_tile(tile: _Tile):
-            outputs = linearise_step(*self._tile(tile, flat), newton=self.newton)
+            outputs = linearise_step(*self._tile(tile, flat), **keywords)
             return tuple(np.asarray(output) for output in outputs)
 
         f = np.full(self.total, np.inf)  # lanes left out are frozen: their values are not used
@@ -316,12 +340,49 @@ class _Refinement:
             batch = self.chunk.groups[0].batch(self.role)
             lanes = pack_tiles(np.arange(self.total), self.size)[0]
             tile = _Tile(batch, lanes, self.chunk.size, self.lower, self.upper)
-            linearise_step.warm(*self._tile(tile, flat), newton=self.newton)
+            linearise_step.warm(*self._tile(tile, flat), **self._keywords(False))
         elif self.members is None:
-            linearise_step.warm(*self._whole(flat), newton=self.newton)
+            linearise_step.warm(*self._whole(flat), **self._keywords(False))
         else:
             for args, _, _ in self._groups(flat):
                 linearise.warm(*args)
+
+
+def polish_ranks(chunk: Chunk, options: TuneOptions) -> bool:
+    """Whether the polish's program also ranks ``chunk``'s candidates on the reporting grid
+    (:func:`report_values`): a polish, single-lane problems of one simulator, and loops
+    without dead time (whose polish simulates its primal apart from its model, see
+    :func:`~sostiae_jax.gauss_newton.linearise_step`)."""
+    if options.polish_iterations == 0 or chunk.members(1) is not None:
+        return False
+    return chunk.groups[0].members[0].kind == "lanes"
+
+
+def report_values(
+    chunk: Chunk, options: TuneOptions, theta: np.ndarray, tiles: dict | None = None
+) -> np.ndarray:
+    """The objective on the reporting grid at theta ``(G, P, 3)`` -> ``(G, P)``.
+
+    Where :func:`polish_ranks`, by the polish's own program (its objective alone,
+    ``values_only``), in the polish's layout: its tiles (``tiles``: their cache, shared with
+    the polish, see :class:`_Tile`), or the whole chunk one point at a time. A cold process
+    then compiles no objective program for the reporting grid: set (a)'s cold ``tune-batch``
+    processes 5.6 -> 5.2 s (medians of 4, side by side, ``benchmarks/versions.py
+    --process``), its warm calls as fast, every result the same to 2.5e-15
+    (``benchmarks/README.md``). Otherwise :func:`objective_values`.
+    """
+    if not polish_ranks(chunk, options):
+        return objective_values(chunk, "report", theta)
+    points = theta.shape[0]
+    if _Refinement(chunk, "report", 1).in_tiles:
+        evaluation = _Refinement(chunk, "report", points, tiles)
+        every = np.ones(points * chunk.size, dtype=bool)  # padding too: the selection ranks it
+        with _tile_pool(True) as evaluation.pool:
+            f, _ = evaluation.evaluate(theta.reshape(-1, 3), every, values_only=True)
+        return f.reshape(points, chunk.size)
+    whole = _Refinement(chunk, "report", 1)
+    every = np.ones(chunk.size, dtype=bool)
+    return np.stack([whole.evaluate(point, every, values_only=True)[0] for point in theta])
 
 
 def refine(
@@ -331,16 +392,18 @@ def refine(
     iterations: int,
     tolerance: float = 1e-10,
     patience: int = 4,
+    tiles: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Projected Gauss-Newton from theta ``(G, P, 3)`` on the ``role`` grid (``tolerance``,
     ``patience``: see :func:`~sostiae_jax.gauss_newton.projected_gauss_newton`); chunks of
     single-lane problems longer than a tile run in tiles (:data:`REFINE_TILE`, and
-    :data:`POLISH_TILE` on the reporting grid).
+    :data:`POLISH_TILE` on the reporting grid; ``tiles``: a cache of placed tiles shared with
+    the chunk's other evaluations, see :class:`_Tile`).
 
     Returns ``(theta (G, P, 3), f (G, P), evaluations)``.
     """
     points = theta.shape[0]
-    refinement = _Refinement(chunk, role, points)
+    refinement = _Refinement(chunk, role, points, tiles)
     # a chunk's padding problems (copies of its first) are left where they start: in tiles,
     # their lanes are never evaluated
     real = np.tile(np.arange(chunk.size) < len(chunk.items), points) if FREEZE_PADDING else None
@@ -361,16 +424,19 @@ def refine(
 def later_warm_ups(chunk: Chunk, options: TuneOptions) -> list[Callable[[], None]]:
     """The warm-ups of the search's stages on the reporting grid (see
     :meth:`sostiae_jax._setup._Program.warm`), in the order the search needs them: the
-    ranking's objective (a step per group), then the polish's evaluations. Run on another
-    thread while the search grid's stages run, their compiles overlap that work
-    (``runner.COMPILE_AHEAD``). None for ``method="optax"``."""
+    ranking's objective (a step per group; none where the polish's program ranks, see
+    :func:`polish_ranks`), then the polish's evaluations. Run on another thread while the
+    search grid's stages run, their compiles overlap that work (``runner.COMPILE_AHEAD``).
+    None for ``method="optax"``."""
     if options.method != "gauss-newton":
         return []
     theta = np.zeros((min(options.refine, options.starts), chunk.size, 3))
-    steps: list[Callable[[], None]] = [
-        partial(_warm_objective, batch, blocks[0])
-        for batch, blocks in _objective_blocks(chunk, "report", theta)
-    ]
+    steps: list[Callable[[], None]] = []
+    if not polish_ranks(chunk, options):  # (else the polish's program ranks too)
+        steps += [
+            partial(_warm_objective, batch, blocks[0])
+            for batch, blocks in _objective_blocks(chunk, "report", theta)
+        ]
     if options.polish_iterations > 0:
         steps.append(partial(_warm_refinement, chunk, "report", 1))
     return steps
@@ -414,15 +480,15 @@ def _select(chunk: Chunk, candidates: np.ndarray, losses: np.ndarray):
     return candidates[rows, pick], any_stable, finite[rows, pick]
 
 
-def _refine_best(chunk: Chunk, points: np.ndarray, count: int, iterations: int):
+def _refine_best(chunk: Chunk, options: TuneOptions, points: np.ndarray, count: int, tiles: dict):
     """Screen ``points (S, P, 3)`` on the search grid, refine the ``count`` best there and
     evaluate them on the reporting grid: ``(refined (count, P, 3), decided (count, P),
     evaluations)``."""
     loss = objective_values(chunk, "search", points)
     best = np.argsort(loss, axis=0, kind="stable")[:count]
     theta = points[best, np.arange(chunk.size)[None, :]]
-    refined, _, evaluations = refine(chunk, "search", theta, iterations)
-    return refined, objective_values(chunk, "report", refined), evaluations
+    refined, _, evaluations = refine(chunk, "search", theta, options.iterations)
+    return refined, report_values(chunk, options, refined, tiles), evaluations
 
 
 def hop_points(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, round_: int) -> np.ndarray:
@@ -436,13 +502,14 @@ def hop_points(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, round_: i
     return np.clip(np.maximum(chosen, floor)[None] * factors, chunk.lower, chunk.upper)
 
 
-def _hop(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, value: np.ndarray):
-    """Rounds of basin hopping around ``chosen (P, 3)`` (reporting-grid objective ``value``)."""
+def _hop(chunk: Chunk, options: TuneOptions, chosen: np.ndarray, value: np.ndarray, tiles):
+    """Rounds of basin hopping around ``chosen (P, 3)`` (reporting-grid objective ``value``;
+    ``tiles``: see :func:`refine`)."""
     evaluations = 0
     count = min(options.refine, options.starts)
     for round_ in range(options.hops):
         points = hop_points(chunk, options, chosen, round_)
-        refined, decided, spent = _refine_best(chunk, points, count, options.iterations)
+        refined, decided, spent = _refine_best(chunk, options, points, count, tiles)
         evaluations += spent
         # the candidate is the round's least-loss stable one, if any
         candidate, stable, loss = _select(chunk, refined.transpose(1, 0, 2), decided.T)
@@ -466,7 +533,8 @@ def search_chunk(chunk: Chunk, options: TuneOptions) -> SearchOutcome:
     pick = np.concatenate([np.zeros((1, chunk.size), dtype=int), best], axis=0)  # (R, P)
     theta = screened[pick, np.arange(chunk.size)[None, :]]
     refined, _, evaluations = refine(chunk, "search", theta, options.iterations)
-    decided = objective_values(chunk, "report", refined)  # (R, P) on the grid that decides
+    tiles: dict = {}  # the reporting grid's placed tiles, shared by the ranking and polish
+    decided = report_values(chunk, options, refined, tiles)  # (R, P) on the grid that decides
     # value: the chosen point's objective on the reporting grid
     chosen, any_stable, value = _select(chunk, refined.transpose(1, 0, 2), decided.T)
     if not np.all(any_stable):  # fall back on the screened points for those problems
@@ -480,7 +548,7 @@ def search_chunk(chunk: Chunk, options: TuneOptions) -> SearchOutcome:
         any_stable = any_stable | fallback_stable
     if chunk.hard and options.hops > 0:
         value = np.where(any_stable, value, np.inf)
-        chosen, spent = _hop(chunk, options, chosen, value)
+        chosen, spent = _hop(chunk, options, chosen, value, tiles)
         evaluations += spent
         any_stable = any_stable | stable_candidates(chunk, chosen[:, None, :])[:, 0]
     if options.polish_iterations > 0:
@@ -491,6 +559,7 @@ def search_chunk(chunk: Chunk, options: TuneOptions) -> SearchOutcome:
             options.polish_iterations,
             POLISH_TOLERANCE,
             POLISH_PATIENCE,
+            tiles,
         )
         evaluations += spent
         keep = stable_candidates(chunk, polished[0][:, None, :])[:, 0] | ~any_stable

@@ -249,6 +249,36 @@ def test_linearise_step_is_linearise_then_a_descent_step():
     assert after < float(f[0])
 
 
+def test_the_polish_program_gives_the_objective_alone_on_request():
+    """``linearise_step(values_only=True)`` on the reporting grid (a traced flag: one program
+    for both uses) returns the objective program's value and a zero step, and with the flag
+    off the objective and step of the call without it; a point whose loop is not finite gets
+    ``inf`` both ways."""
+    import jax.numpy as jnp
+
+    from sostiae_jax.batching import Problem, make_chunk, prepare
+    from sostiae_jax.gauss_newton import linearise_step
+    from sostiae_jax.objective import objective
+
+    cases = [sj.make_case("1/(s+1)^3", ts, PO, "PID") for ts in (10.0, 4.0)]
+    items = [prepare(Problem((case,)), sj.TuneOptions()) for case in cases]
+    batch = make_chunk(items, 2).groups[0].report
+    assert batch.spec.model_steps > 0
+    theta = np.array([[[0.9, 0.5, 0.3], [1e300, 0.0, 0.0]]])  # the second: not finite
+    lower = np.stack([item.lower for item in items])
+    upper = np.full((2, 3), np.inf)
+    args = (batch.arrays, jnp.asarray(theta), batch.spec, jnp.asarray(batch.weights), None)
+    alone = np.asarray(objective(batch.arrays, jnp.asarray(theta), batch.spec))[0]
+    f, step = linearise_step(*args, lower, upper, newton=True, values_only=np.bool_(True))
+    np.testing.assert_allclose(np.asarray(f), alone, rtol=1e-13)
+    assert np.isfinite(f[0]) and f[1] == np.inf and np.all(np.asarray(step) == 0.0)
+    f_on, step_on = linearise_step(*args, lower, upper, newton=True, values_only=np.bool_(False))
+    f_plain, step_plain = linearise_step(*args, lower, upper, newton=True)
+    np.testing.assert_array_equal(np.asarray(f_on), np.asarray(f_plain))
+    np.testing.assert_allclose(np.asarray(step_on), np.asarray(step_plain), rtol=1e-12)
+    assert float(f_on[0]) == float(f[0]) and np.any(np.asarray(step_on)[0] != 0.0)
+
+
 def test_model_chain_links_the_samples_of_each_time_block_only():
     from sostiae_jax.gauss_newton import model_chain
     from sostiae_jax.objective import KernelSpec

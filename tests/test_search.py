@@ -114,30 +114,82 @@ def test_objective_values_in_blocks_of_points_change_no_result(monkeypatch):
         np.testing.assert_array_equal(getattr(blocks, key), getattr(whole, key))
 
 
-def _recorded_steps(monkeypatch) -> list:
-    """``(newton, theta shape)`` of every ``linearise_step`` call the search makes from now."""
+@pytest.mark.parametrize("layout", ["whole", "tiles"])
+def test_the_polish_program_ranks_as_the_objective_program_would(monkeypatch, layout):
+    # on the reporting grid of loops without dead time the ranking's values come from the
+    # polish's own program (its objective alone), in the polish's layout: they are the
+    # objective program's, to rounding, for every point and problem (padding included)
+    import sostiae_jax.search as search
+    from sostiae_jax.batching import Problem, make_chunk, prepare
+
+    if layout == "tiles":
+        monkeypatch.setattr(search, "WHOLE_LANES", 0)
+        monkeypatch.setattr(search, "POLISH_TILE", 2)
+    options = sj.TuneOptions()
+    plants = [([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])]
+    items = [prepare(Problem((sj.make_case(p, 2.5, 1.0),)), options) for p in plants]
+    chunk = make_chunk(items, options.chunk_size)
+    assert search.polish_ranks(chunk, options) and chunk.size == 4
+    rng = np.random.default_rng(1)
+    theta = np.clip(rng.uniform(0.0, 3.0, size=(3, chunk.size, 3)), chunk.lower, chunk.upper)
+    tiles: dict = {}
+    ranked = search.report_values(chunk, options, theta, tiles)
+    expected = search.objective_values(chunk, "report", theta)
+    assert ranked.shape == (3, 4) and np.all(np.isfinite(ranked))
+    np.testing.assert_allclose(ranked, expected, rtol=1e-12)
+    # tiles of the same problems are placed once (3 points x 4 problems in tiles of 2: 2 sets)
+    assert len(tiles) == (2 if layout == "tiles" else 0)
+    assert not search.polish_ranks(chunk, sj.TuneOptions(polish_iterations=0))
+
+
+def test_a_tile_of_the_same_problems_reuses_its_placed_arrays():
+    import sostiae_jax.search as search
+    from sostiae_jax.batching import Problem, make_chunk, prepare
+
+    options = sj.TuneOptions()
+    plants = ("1/(s+1)", "1/(s+2)")
+    items = [prepare(Problem((sj.make_case(p, 2.5, 1.0),)), options) for p in plants]
+    chunk = make_chunk(items, options.chunk_size)
+    batch = chunk.groups[0].report
+    lower, upper = np.tile(chunk.lower, (2, 1)), np.tile(chunk.upper, (2, 1))
+    cache: dict = {}
+    first = search._Tile(batch, np.array([0, 1]), chunk.size, lower, upper, cache)
+    again = search._Tile(batch, np.array([2, 3]), chunk.size, lower, upper, cache)  # point 1
+    other = search._Tile(batch, np.array([1, 0]), chunk.size, lower, upper, cache)
+    assert again.arrays is first.arrays and again.lower is first.lower
+    assert other.arrays is not first.arrays and len(cache) == 2
+    np.testing.assert_array_equal(np.asarray(other.lower), lower[[1, 0]])
+    np.testing.assert_array_equal(np.asarray(again.lanes), [2, 3])
+
+
+def _recorded_steps(monkeypatch) -> tuple[list, list]:
+    """``(newton, theta shape)`` of every ``linearise_step`` call the search makes from now:
+    the Gauss-Newton evaluations, and the calls for the objective alone (``values_only``, the
+    ranking on the reporting grid, ``search.report_values``)."""
     import sostiae_jax.search as search
 
-    shapes = []
+    shapes, ranking = [], []
     original = search.linearise_step
 
     def recording(arrays, theta, spec, *args, newton=False, **kwargs):
-        shapes.append((newton, theta.shape))
+        (ranking if kwargs.get("values_only") else shapes).append((newton, theta.shape))
         return original(arrays, theta, spec, *args, newton=newton, **kwargs)
 
     monkeypatch.setattr(search, "linearise_step", recording)
-    return shapes
+    return shapes, ranking
 
 
 def test_chunks_of_at_most_whole_lanes_run_whole(monkeypatch):
     # a batch of 64 lanes would take two polish tiles of 48: it runs whole
     import sostiae_jax.search as search
 
-    shapes = _recorded_steps(monkeypatch)
+    shapes, ranking = _recorded_steps(monkeypatch)
     monkeypatch.setattr(search, "WHOLE_LANES", 4)
     monkeypatch.setattr(search, "POLISH_TILE", 3)  # 4 lanes: at most WHOLE_LANES
     sj.tune_batch([([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])], ts=2.5, po=1.0)
     assert (True, (1, 4, 3)) in shapes and (True, (1, 3, 3)) not in shapes
+    # the polish's program ranks the 3 refined candidates, one point at a time, whole
+    assert ranking == [(True, (1, 4, 3))] * 3
 
 
 def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
@@ -152,7 +204,7 @@ def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
     monkeypatch.setattr(search, "REFINE_TILE", 10**6)  # whole chunks
     monkeypatch.setattr(search, "POLISH_TILE", 10**6)
     whole = sj.tune_batch(plants, ts=2.5, po=1.0)
-    shapes = _recorded_steps(monkeypatch)
+    shapes, ranking = _recorded_steps(monkeypatch)
     evaluations = []
     solver = search.projected_gauss_newton
 
@@ -171,6 +223,8 @@ def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
     monkeypatch.setattr(search, "POLISH_TILE", 2)
     tiled = sj.tune_batch(plants, ts=2.5, po=1.0)
     assert set(shapes) == {(False, (1, 5, 3)), (True, (1, 2, 3))}
+    # the polish's tiles rank the 3 refined candidates of the 4 problems (padding included)
+    assert ranking == [(True, (1, 2, 3))] * 6
     calls = np.diff(evaluations + [len(shapes)])  # tiles evaluated per evaluation
     polish = [count for count, start in zip(calls, evaluations, strict=True) if shapes[start][0]]
     assert calls[0] == 2 and set(calls) <= {1, 2}  # never the padding problem's lanes
@@ -277,11 +331,12 @@ def test_warming_the_later_stages_readies_the_programs_they_call(monkeypatch, la
     for step in search_module.later_warm_ups(chunk, options) + report.report_warm_ups(chunk):
         step()
     ahead = set(warmed)
-    assert {name.rsplit(".", 1)[1] for name, _ in ahead} == {
-        "objective",
-        "linearise" if layout == "robust" else "linearise_step",
-        "simulate_runs",
-    }
+    # (without members, the polish's program ranks the candidates too: search.report_values)
+    assert {name.rsplit(".", 1)[1] for name, _ in ahead} == (
+        {"objective", "linearise", "simulate_runs"}
+        if layout == "robust"
+        else {"linearise_step", "simulate_runs"}
+    )
     called.clear()
     search_module.search_chunk(chunk, options)
     searched = set(called)
