@@ -250,8 +250,9 @@ def worker_state(names: tuple[str, ...] = ()) -> dict[str, Any]:
         name: program._cache_size()
         for name, program in programs.items()
         if hasattr(program, "_cache_size")
-        # linearise alone runs for robust problems only (the default path fuses it)
-        and (name != "linearise" or program._cache_size() > 0)
+        # linearise alone runs for robust problems only (the default path fuses it), the
+        # objective's program for them and small chunks (search.search_values, report_values)
+        and (name not in ("linearise", "objective") or program._cache_size() > 0)
     }
     return state
 

@@ -57,7 +57,7 @@ from .objective import (
     Linearisation,
     block_names,
     linearisation,
-    linearise,
+    linearisation_values,
     primal_objective,
 )
 
@@ -499,22 +499,32 @@ def linearise_step(
     inner: int = INNER_ITERATIONS,
     newton: bool = False,
     values_only=False,
+    shifted=None,
 ):
     """The objective at theta ``(G, L, 3)`` and the Gauss-Newton step from there, in one
-    jitted call (no residuals leave the device): ``(f (G L,), step (G L, 3))``.
+    jitted call (no residuals leave the device): ``(f (G L,), step (G L, 3), values (S, G
+    L))``, ``values`` the objective at each point the linearisation simulates: theta and the
+    three shifted points of the forward differences (``S = 4``; on the model grid where
+    ``spec.model_steps``, see :func:`~sostiae_jax.objective.linearisation_values`), or, on
+    the polish's path (``newton`` on a grid with ``spec.model_steps``), theta alone on the
+    full grid (``S = 1``, ``f`` itself).
 
     For a group whose problems are single lanes: ``weights`` and ``quadratic`` (or ``None``:
     every row L1) are the model rows' ``(n, G L)``, ``lower`` and ``upper`` the bounds
     ``(G L, 3)``. ``newton``: the Newton step on the interpolated model (the polish, see the
     module docstring), else the IRLS step that :func:`gauss_newton_step` computes on the host.
 
-    ``values_only`` (a traced flag; on a grid with ``spec.model_steps`` and ``newton``: the
-    polish's program): the objective alone (:func:`~sostiae_jax.objective.objective`'s value),
-    with a zero step, in a branch of the same program that skips the model and the step, so
-    that the polish's program also ranks the candidates it is to polish and a cold process
-    compiles no objective program for that grid (``search.report_values``). Elsewhere it is
-    ignored; pass it always (or never) to a program, as a call with and one without it are
-    two programs.
+    ``values_only`` (a traced flag): a zero step, in a branch of the same program that skips
+    the step, and on the polish's path the model too, so that the objective alone costs about
+    what the objective's own program would (:func:`~sostiae_jax.objective.objective`'s
+    value): the polish's program also ranks the candidates it is to polish
+    (``search.report_values``). ``shifted (3, G, L, 3)`` (off the polish's path): the three
+    other points simulated, by default those of the forward differences
+    (:func:`~sostiae_jax.objective.shifted_points`, which the search passes itself), so that
+    the screen can pass other points to the refinement's program and read their ``values``
+    (``search.search_values``). With both, a cold process compiles no objective program for
+    single-lane problems (set (a): three programs instead of five, ``benchmarks/README.md``).
+    A call with and one without either keyword are two programs: pass each always or never.
     """
     flat = theta.reshape(-1, 3)
     if newton and spec.model_steps:
@@ -526,14 +536,19 @@ def linearise_step(
             step = _device_step(lin, weights, quadratic, flat, lower, upper, inner, chain)
             return lin.f.reshape(-1), step
 
-        def values(_):
+        def objective_alone(_):
             return f.reshape(-1), jnp.zeros_like(flat)
 
-        return jax.lax.cond(values_only, values, full, None)
-    lin = linearise(arrays, theta, spec)
+        f_out, step = jax.lax.cond(values_only, objective_alone, full, None)
+        return f_out, step, f.reshape(1, -1)
+    lin, values = linearisation_values(arrays, theta, spec, None, shifted)
     chain = model_chain(spec, lin.r.shape[0], arrays.points.shape[1]) if newton else None
-    step = _device_step(lin, weights, quadratic, flat, lower, upper, inner, chain)
-    return lin.f.reshape(-1), step
+
+    def step_of(_):
+        return _device_step(lin, weights, quadratic, flat, lower, upper, inner, chain)
+
+    step = jax.lax.cond(values_only, lambda _: jnp.zeros_like(flat), step_of, None)
+    return lin.f.reshape(-1), step, values.reshape(values.shape[0], -1)
 
 
 def projected_gauss_newton(

@@ -53,6 +53,8 @@ __all__ = [
     "lane_objective",
     "linearise",
     "linearisation",
+    "linearisation_values",
+    "shifted_points",
     "primal_objective",
     "model_weights",
     "block_names",
@@ -328,8 +330,7 @@ def linearise(arrays: GridArrays, theta, spec: KernelSpec):
     model's objective; else ``g`` is that of ``f`` and the model's rows are taken from the
     full responses.
     """
-    f = primal_objective(arrays, theta, spec) if spec.model_steps else None
-    return linearisation(arrays, theta, spec, f)
+    return linearisation(arrays, theta, spec)
 
 
 def primal_objective(arrays: GridArrays, theta, spec: KernelSpec):
@@ -340,12 +341,34 @@ def primal_objective(arrays: GridArrays, theta, spec: KernelSpec):
 
 def linearisation(arrays: GridArrays, theta, spec: KernelSpec, f=None):
     """:func:`linearise` unjitted, for use inside a program; with ``spec.model_steps``,
-    ``f (G, L)`` is the objective at theta (:func:`primal_objective`), which this does not
-    compute again."""
+    ``f (G, L)`` may be the objective at theta (:func:`primal_objective`), which this then
+    does not compute again."""
+    return linearisation_values(arrays, theta, spec, f)[0]
+
+
+def shifted_points(theta):
+    """The three points ``(3, G, L, 3)`` of the forward differences at theta ``(G, L, 3)``:
+    ``theta + FD_STEP max(1, |theta_i|) e_i`` (NumPy or JAX arrays; the same values either
+    way: one product by 1 or 0 and one sum per entry)."""
+    xp = jnp if isinstance(theta, jax.Array) else np
+    step = FD_STEP * xp.maximum(1.0, xp.abs(theta))
+    eye = xp.eye(3, dtype=theta.dtype)
+    return xp.stack([theta + step * eye[i] for i in range(3)])
+
+
+def linearisation_values(arrays: GridArrays, theta, spec: KernelSpec, f=None, shifted=None):
+    """``(lin, values)``: :func:`linearisation`, and the objective at each of the four points
+    it simulates, ``values (4, G, L)`` (on the model grid where ``spec.model_steps``). The
+    three shifted points are :func:`shifted_points` of theta, or ``shifted (3, G, L, 3)``
+    where given (then ``lin`` is only meaningful if they are those points: the search's
+    screen passes others and reads ``values`` alone)."""
     groups, count = theta.shape[:2]
+    if spec.model_steps and f is None:
+        f = primal_objective(arrays, theta, spec)
     step = FD_STEP * jnp.maximum(1.0, jnp.abs(theta))
-    eye = jnp.eye(3, dtype=theta.dtype)
-    points = jnp.concatenate([theta] + [theta + step * eye[i] for i in range(3)])
+    if shifted is None:
+        shifted = shifted_points(theta)
+    points = jnp.concatenate([theta[None], shifted]).reshape(4 * groups, count, 3)
     inv_step = 1.0 / jnp.moveaxis(step, -1, 0)  # (3, G, L)
     if spec.model_steps:
         model_arrays, model_spec = _model_grid(arrays, spec)
@@ -377,9 +400,10 @@ def linearisation(arrays: GridArrays, theta, spec: KernelSpec, f=None):
     r0 = residual[:, 0]
     jac = jnp.stack([(residual[:, i + 1] - r0) * inv_step[i] for i in range(3)])
     bad = ~jnp.isfinite(f) | ~jnp.all(jnp.isfinite(grads), axis=-1)
-    return Linearisation(
+    lin = Linearisation(
         jnp.where(bad, jnp.inf, f), grads, r0.astype(MODEL_DTYPE), jac.astype(MODEL_DTYPE)
     )
+    return lin, values
 
 
 def model_samples(counts, samples: int) -> tuple[np.ndarray, np.ndarray]:

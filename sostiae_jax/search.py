@@ -40,7 +40,7 @@ from .batching import Chunk, Group, _put
 from .case import TuneOptions
 from .gauss_newton import aggregate, gauss_newton_step, linearise_step, projected_gauss_newton
 from .interrupt import check
-from .objective import linearise, objective
+from .objective import linearise, objective, shifted_points
 from .stability import loop_batch, stability_margin
 
 __all__ = [
@@ -49,6 +49,7 @@ __all__ = [
     "objective_values",
     "point_blocks",
     "refine",
+    "search_values",
     "polish_ranks",
     "report_values",
     "pack_tiles",
@@ -262,25 +263,33 @@ class _Refinement:
             self.device_weights = _put(weights)
             self.device_quadratic = None if quadratic is None else _put(quadratic)
 
-    def _whole(self, flat: np.ndarray) -> tuple:
-        """The arguments of :func:`linearise_step` for the whole chunk at ``flat``."""
+    def _call(
+        self,
+        theta: np.ndarray,
+        tile: _Tile | None = None,
+        values_only: bool = False,
+        shifted: np.ndarray | None = None,
+    ) -> tuple[tuple, dict]:
+        """``(args, keywords)`` of :func:`linearise_step` at theta ``(G, L, 3)`` (host), for
+        ``tile`` or the whole chunk: on the reporting grid with ``values_only`` (always
+        passed, so that the polish and the ranking meet one program), elsewhere with the three
+        other points ``shifted (3, G, L, 3)`` (by default the forward differences', always
+        passed, so that the refinement and the screen meet one program)."""
         batch = self.chunk.groups[0].batch(self.role)
-        theta = _put(flat.reshape(self.points, self.chunk.size, 3))
-        weights, quadratic = self.device_weights, self.device_quadratic
-        return (batch.arrays, theta, batch.spec, weights, quadratic, self.lower, self.upper)
-
-    def _keywords(self, values_only: bool) -> dict:
-        """The keywords of :func:`linearise_step` (``values_only`` always passed on the
-        reporting grid, so that both uses meet one program)."""
-        if not self.newton:
-            return {"newton": False}
-        return {"newton": True, "values_only": np.bool_(values_only)}
-
-    def _tile(self, tile: _Tile, flat: np.ndarray) -> tuple:
-        """The arguments of :func:`linearise_step` for ``tile`` at ``flat``."""
-        spec = self.chunk.groups[0].batch(self.role).spec
-        theta = _put(flat[tile.lanes][None])
-        return (tile.arrays, theta, spec, tile.weights, tile.quadratic, tile.lower, tile.upper)
+        keywords: dict[str, Any] = {"newton": self.newton, "values_only": np.bool_(values_only)}
+        if self.newton:
+            placed = _put(theta)
+        else:
+            others = shifted_points(theta) if shifted is None else shifted
+            placed, keywords["shifted"] = jax.device_put((np.asarray(theta), np.asarray(others)))
+        args: tuple
+        if tile is None:
+            weights, quadratic = self.device_weights, self.device_quadratic
+            args = (batch.arrays, placed, batch.spec, weights, quadratic, self.lower, self.upper)
+        else:
+            args = (tile.arrays, placed, batch.spec, tile.weights, tile.quadratic)
+            args += (tile.lower, tile.upper)
+        return args, keywords
 
     def _groups(self, flat: np.ndarray):
         """Per group: the :func:`linearise` arguments at ``flat``, the model's weights."""
@@ -298,8 +307,9 @@ class _Refinement:
         if self.in_tiles:
             return self._evaluate_tiles(flat, active, values_only)
         if self.members is None:
-            keywords = self._keywords(values_only)
-            f, step = linearise_step(*self._whole(flat), **keywords)
+            theta = flat.reshape(self.points, self.chunk.size, 3)
+            args, keywords = self._call(theta, values_only=values_only)
+            f, step, _ = linearise_step(*args, **keywords)
             return np.asarray(f), np.asarray(step)
         models = [(linearise(*args), w, q) for args, w, q in self._groups(flat)]
         f_lanes = np.concatenate([np.asarray(lin.f).reshape(-1) for lin, _, _ in models])
@@ -318,11 +328,11 @@ class _Refinement:
                 for lanes in pack_tiles(live, size)
             ]
             touched = list(tiles)
-        keywords = self._keywords(values_only)
 
         def evaluate_tile(tile: _Tile):
-            outputs = linearise_step(*self._tile(tile, flat), **keywords)
-            return tuple(np.asarray(output) for output in outputs)
+            args, keywords = self._call(flat[tile.lanes][None], tile, values_only)
+            f_tile, step_tile, _ = linearise_step(*args, **keywords)
+            return np.asarray(f_tile), np.asarray(step_tile)
 
         f = np.full(self.total, np.inf)  # lanes left out are frozen: their values are not used
         step = np.zeros_like(flat)
@@ -332,6 +342,47 @@ class _Refinement:
             step[tile.lanes] = step_tile
         return f, step
 
+    def values(self, points: np.ndarray) -> np.ndarray:
+        """The objective at points ``(S, P, 3)`` of every problem, ``(S, P)``, by the
+        evaluations' own program (single-lane problems on a grid without a model simulated
+        apart, see :func:`search_values`): four points per lane and call, in the slots of
+        theta and its three shifted points, in the evaluations' layout (tiles of lanes of one
+        point each, or the whole chunk at ``self.points`` points); the last call padded with
+        the last point."""
+        count, problems = points.shape[0], self.chunk.size
+        per_call = 4 if self.in_tiles else 4 * self.points
+        calls = -(-count // per_call)
+        padded = np.concatenate([points, np.repeat(points[-1:], calls * per_call - count, 0)])
+        if self.in_tiles:
+            batch = self.chunk.groups[0].batch(self.role)
+            tiles = [
+                _Tile(batch, lanes, problems, self.lower, self.upper, self.tile_cache)
+                for lanes in pack_tiles(np.arange(problems), self.size)
+            ]
+            jobs: list[tuple[_Tile | None, int]] = [(t, k) for k in range(calls) for t in tiles]
+        else:
+            jobs = [(None, k) for k in range(calls)]
+
+        def evaluate(job) -> np.ndarray:
+            tile, k = job
+            block = padded[k * per_call : (k + 1) * per_call]  # (per_call, P, 3)
+            if tile is not None:
+                block = block[:, tile.lanes % problems]
+            block = block.reshape(4, -1, *block.shape[1:])  # theta's slot, the three others
+            args, keywords = self._call(block[0], tile, values_only=True, shifted=block[1:])
+            return np.asarray(linearise_step(*args, **keywords)[2])
+
+        check()
+        out = np.empty((calls * per_call, problems))
+        outputs = run_calls([partial(evaluate, job) for job in jobs], self.pool)
+        for (tile, k), value in zip(jobs, outputs, strict=True):
+            rows = slice(k * per_call, (k + 1) * per_call)
+            if tile is None:
+                out[rows] = value.reshape(per_call, problems)
+            else:
+                out[rows, tile.lanes % problems] = value.reshape(per_call, -1)
+        return out[:count]
+
     def warm(self) -> None:
         """Make ready the programs of the evaluations (see :meth:`_setup._Program.warm`), at
         the lower bounds (any point has the same programs)."""
@@ -340,12 +391,31 @@ class _Refinement:
             batch = self.chunk.groups[0].batch(self.role)
             lanes = pack_tiles(np.arange(self.total), self.size)[0]
             tile = _Tile(batch, lanes, self.chunk.size, self.lower, self.upper)
-            linearise_step.warm(*self._tile(tile, flat), **self._keywords(False))
+            args, keywords = self._call(flat[tile.lanes][None], tile)
+            linearise_step.warm(*args, **keywords)
         elif self.members is None:
-            linearise_step.warm(*self._whole(flat), **self._keywords(False))
+            args, keywords = self._call(flat.reshape(self.points, self.chunk.size, 3))
+            linearise_step.warm(*args, **keywords)
         else:
             for args, _, _ in self._groups(flat):
                 linearise.warm(*args)
+
+
+def search_values(chunk: Chunk, options: TuneOptions, points: np.ndarray) -> np.ndarray:
+    """The objective on the search grid at points ``(S, P, 3)`` -> ``(S, P)`` (the screen).
+
+    Where the refinement runs in tiles (single-lane problems of one simulator, more lanes than
+    a tile), by the refinement's own program (four points per lane and call,
+    :meth:`_Refinement.values`), so that a cold process compiles no objective program for
+    the search grid; otherwise (problems with members, small chunks) by
+    :func:`objective_values`, whose one call for all the points of a small chunk is the
+    faster there (set (b)'s dead-time chunks: the kernel's steps run one after another
+    whatever the lanes, ``benchmarks/README.md``)."""
+    refinement = _Refinement(chunk, "search", min(options.refine, options.starts))
+    if not refinement.in_tiles:
+        return objective_values(chunk, "search", points)
+    with _tile_pool(True) as refinement.pool:
+        return refinement.values(points)
 
 
 def polish_ranks(chunk: Chunk, options: TuneOptions) -> bool:
@@ -484,7 +554,7 @@ def _refine_best(chunk: Chunk, options: TuneOptions, points: np.ndarray, count: 
     """Screen ``points (S, P, 3)`` on the search grid, refine the ``count`` best there and
     evaluate them on the reporting grid: ``(refined (count, P, 3), decided (count, P),
     evaluations)``."""
-    loss = objective_values(chunk, "search", points)
+    loss = search_values(chunk, options, points)
     best = np.argsort(loss, axis=0, kind="stable")[:count]
     theta = points[best, np.arange(chunk.size)[None, :]]
     refined, _, evaluations = refine(chunk, "search", theta, options.iterations)
@@ -527,7 +597,7 @@ def search_chunk(chunk: Chunk, options: TuneOptions) -> SearchOutcome:
         return search_chunk_optax(chunk, options)
     starts = start_points(options)
     screened = np.clip(starts[:, None, :], chunk.lower[None], chunk.upper[None])  # (S, P, 3)
-    screen_loss = objective_values(chunk, "search", screened)
+    screen_loss = search_values(chunk, options, screened)
     refine_count = min(options.refine, starts.shape[0])
     best = np.argsort(screen_loss[1:], axis=0, kind="stable")[: refine_count - 1] + 1
     pick = np.concatenate([np.zeros((1, chunk.size), dtype=int), best], axis=0)  # (R, P)

@@ -232,11 +232,13 @@ def test_linearise_step_is_linearise_then_a_descent_step():
     lin = linearise(batch.arrays, jnp.asarray(theta[None]), batch.spec)
     host = gauss_newton_step([(lin, batch.weights, batch.quadratic)], theta, lower, upper)
     args = (batch.arrays, jnp.asarray(theta[None]), batch.spec, jnp.asarray(batch.weights))
-    f, irls = linearise_step(*args, None, lower, upper)  # the refinement's step
+    f, irls, values = linearise_step(*args, None, lower, upper)  # the refinement's step
     assert float(f[0]) == float(lin.f[0, 0])
     np.testing.assert_allclose(np.asarray(irls), host, rtol=1e-4, atol=1e-9)
-    f, step = linearise_step(*args, None, lower, upper, newton=True)  # the polish's
-    assert float(f[0]) == float(lin.f[0, 0])
+    # the objective at the four points simulated: here on the model grid (model_steps)
+    assert values.shape == (4, 1) and float(values[0, 0]) == pytest.approx(float(f[0]), rel=1e-4)
+    f, step, values = linearise_step(*args, None, lower, upper, newton=True)  # the polish's
+    assert float(f[0]) == float(lin.f[0, 0]) and values.shape == (1, 1)
 
     def model(d):
         r = np.asarray(lin.r[:, 0, 0], float) + np.asarray(lin.jac[:, :, 0, 0], float).T @ d
@@ -269,11 +271,12 @@ def test_the_polish_program_gives_the_objective_alone_on_request():
     upper = np.full((2, 3), np.inf)
     args = (batch.arrays, jnp.asarray(theta), batch.spec, jnp.asarray(batch.weights), None)
     alone = np.asarray(objective(batch.arrays, jnp.asarray(theta), batch.spec))[0]
-    f, step = linearise_step(*args, lower, upper, newton=True, values_only=np.bool_(True))
+    f, step, _ = linearise_step(*args, lower, upper, newton=True, values_only=np.bool_(True))
     np.testing.assert_allclose(np.asarray(f), alone, rtol=1e-13)
     assert np.isfinite(f[0]) and f[1] == np.inf and np.all(np.asarray(step) == 0.0)
-    f_on, step_on = linearise_step(*args, lower, upper, newton=True, values_only=np.bool_(False))
-    f_plain, step_plain = linearise_step(*args, lower, upper, newton=True)
+    on = np.bool_(False)
+    f_on, step_on, _ = linearise_step(*args, lower, upper, newton=True, values_only=on)
+    f_plain, step_plain, _ = linearise_step(*args, lower, upper, newton=True)
     np.testing.assert_array_equal(np.asarray(f_on), np.asarray(f_plain))
     np.testing.assert_allclose(np.asarray(step_on), np.asarray(step_plain), rtol=1e-12)
     assert float(f_on[0]) == float(f[0]) and np.any(np.asarray(step_on)[0] != 0.0)

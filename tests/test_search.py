@@ -142,6 +142,33 @@ def test_the_polish_program_ranks_as_the_objective_program_would(monkeypatch, la
     assert not search.polish_ranks(chunk, sj.TuneOptions(polish_iterations=0))
 
 
+@pytest.mark.parametrize("layout", ["whole", "tiles"])
+def test_the_refinement_program_screens_as_the_objective_program_would(monkeypatch, layout):
+    # where the refinement runs in tiles, the screen's values on the search grid come from its
+    # own program (four points per lane and call, in the slots of its forward differences):
+    # they are the objective program's, to rounding; 10 points: the last call padded. A chunk
+    # that runs whole is screened by the objective's program itself
+    import sostiae_jax.search as search
+    from sostiae_jax.batching import Problem, make_chunk, prepare
+
+    shapes, values = _recorded_steps(monkeypatch)
+    if layout == "tiles":
+        monkeypatch.setattr(search, "WHOLE_LANES", 0)
+        monkeypatch.setattr(search, "REFINE_TILE", 3)  # 2 tiles of the 4 problems
+    options = sj.TuneOptions()
+    plants = [([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])]
+    items = [prepare(Problem((sj.make_case(p, 2.5, 1.0),)), options) for p in plants]
+    chunk = make_chunk(items, options.chunk_size)
+    rng = np.random.default_rng(2)
+    points = np.clip(rng.uniform(0.0, 3.0, size=(10, chunk.size, 3)), chunk.lower, chunk.upper)
+    screened = search.search_values(chunk, options, points)
+    expected = search.objective_values(chunk, "search", points)
+    assert screened.shape == (10, 4) and np.all(np.isfinite(screened))
+    np.testing.assert_allclose(screened, expected, rtol=1e-12)
+    # 3 calls (4 points each) per tile of 3 lanes; none whole
+    assert values == ([(False, (1, 3, 3))] * 6 if layout == "tiles" else []) and not shapes
+
+
 def test_a_tile_of_the_same_problems_reuses_its_placed_arrays():
     import sostiae_jax.search as search
     from sostiae_jax.batching import Problem, make_chunk, prepare
@@ -164,32 +191,34 @@ def test_a_tile_of_the_same_problems_reuses_its_placed_arrays():
 
 def _recorded_steps(monkeypatch) -> tuple[list, list]:
     """``(newton, theta shape)`` of every ``linearise_step`` call the search makes from now:
-    the Gauss-Newton evaluations, and the calls for the objective alone (``values_only``, the
-    ranking on the reporting grid, ``search.report_values``)."""
+    the Gauss-Newton evaluations, and the calls for values alone (``values_only``: the screen
+    on the search grid, ``search.search_values``, and the ranking on the reporting grid,
+    ``search.report_values``)."""
     import sostiae_jax.search as search
 
-    shapes, ranking = [], []
+    shapes, values = [], []
     original = search.linearise_step
 
     def recording(arrays, theta, spec, *args, newton=False, **kwargs):
-        (ranking if kwargs.get("values_only") else shapes).append((newton, theta.shape))
+        (values if kwargs.get("values_only") else shapes).append((newton, theta.shape))
         return original(arrays, theta, spec, *args, newton=newton, **kwargs)
 
     monkeypatch.setattr(search, "linearise_step", recording)
-    return shapes, ranking
+    return shapes, values
 
 
 def test_chunks_of_at_most_whole_lanes_run_whole(monkeypatch):
     # a batch of 64 lanes would take two polish tiles of 48: it runs whole
     import sostiae_jax.search as search
 
-    shapes, ranking = _recorded_steps(monkeypatch)
+    shapes, values = _recorded_steps(monkeypatch)
     monkeypatch.setattr(search, "WHOLE_LANES", 4)
     monkeypatch.setattr(search, "POLISH_TILE", 3)  # 4 lanes: at most WHOLE_LANES
     sj.tune_batch([([1], [1, 1]), ([1], [1, 2, 1]), ([1], [1, 3, 3, 1])], ts=2.5, po=1.0)
     assert (True, (1, 4, 3)) in shapes and (True, (1, 3, 3)) not in shapes
-    # the polish's program ranks the 3 refined candidates, one point at a time, whole
-    assert ranking == [(True, (1, 4, 3))] * 3
+    # the polish's program ranks the 3 refined candidates, one point at a time, whole (the
+    # screen of a chunk that runs whole: by the objective's program, search.search_values)
+    assert values == [(True, (1, 4, 3))] * 3
 
 
 def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
@@ -204,7 +233,7 @@ def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
     monkeypatch.setattr(search, "REFINE_TILE", 10**6)  # whole chunks
     monkeypatch.setattr(search, "POLISH_TILE", 10**6)
     whole = sj.tune_batch(plants, ts=2.5, po=1.0)
-    shapes, ranking = _recorded_steps(monkeypatch)
+    shapes, values = _recorded_steps(monkeypatch)
     evaluations = []
     solver = search.projected_gauss_newton
 
@@ -223,8 +252,9 @@ def test_tiles_change_no_result_and_run_one_program_per_grid(monkeypatch):
     monkeypatch.setattr(search, "POLISH_TILE", 2)
     tiled = sj.tune_batch(plants, ts=2.5, po=1.0)
     assert set(shapes) == {(False, (1, 5, 3)), (True, (1, 2, 3))}
-    # the polish's tiles rank the 3 refined candidates of the 4 problems (padding included)
-    assert ranking == [(True, (1, 2, 3))] * 6
+    # the refinement's tiles screen the 64 starts of the 4 problems (padding included) 4 at a
+    # time, the polish's rank the 3 refined candidates
+    assert values == [(False, (1, 5, 3))] * 16 + [(True, (1, 2, 3))] * 6
     calls = np.diff(evaluations + [len(shapes)])  # tiles evaluated per evaluation
     polish = [count for count, start in zip(calls, evaluations, strict=True) if shapes[start][0]]
     assert calls[0] == 2 and set(calls) <= {1, 2}  # never the padding problem's lanes
