@@ -110,6 +110,8 @@ timed(search, "refine", lambda chunk, role, *a: "polish" if role == "report" els
 timed(search, "objective_values", lambda chunk, role, *a: f"objective values ({role})")
 if hasattr(search, "report_values"):  # (checkouts before c831a84 rank by objective_values)
     timed(search, "report_values", "ranking")
+if hasattr(search, "search_values"):  # (and before 9f0a865 screen by it)
+    timed(search, "search_values", "screen")
 cases = throughput._cases(throughput.SETS[sys.argv[1]][1]())
 t0 = time.perf_counter()
 sj.tune_cases(cases)

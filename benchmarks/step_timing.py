@@ -241,8 +241,15 @@ def screen(args) -> None:
 
     search.objective = recording
     search.OBJECTIVE_LANES = 10**9  # every chunk's points in one call, to cut
+    screen_values = getattr(search, "search_values", None)
+    if screen_values is not None:  # every chunk by the objective's program, as small ones are
+        search.search_values = lambda chunk, options, points: search.objective_values(
+            chunk, "search", points
+        )  # (a tiled chunk is screened by the refinement's program since 9f0a865)
     sj.tune_cases(throughput._cases(throughput.SETS[args.set][1]()))
     search.objective = original
+    if screen_values is not None:
+        search.search_values = screen_values
     print(f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M %Z')}\n")
     print("| kernel | grid steps | points x lanes | block | ms min / median | all points |")
     print("|---|---|---|---|---|---|")

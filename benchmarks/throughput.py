@@ -186,6 +186,8 @@ def _profiled():
     timed(search, "objective_values", lambda chunk, role, theta: f"objective values ({role})")
     if hasattr(search, "report_values"):  # the ranking (by the polish's program, or nested
         timed(search, "report_values", "ranking (report grid)")  # objective values (report))
+    if hasattr(search, "search_values"):  # the screen (likewise by the refinement's program)
+        timed(search, "search_values", "screen (search grid)")
     return spent
 
 

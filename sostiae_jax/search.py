@@ -3,7 +3,8 @@
 Per problem (``P`` of a chunk, each one or more lanes):
 
 1. *screen*: the objective at ``starts`` points on the search grid (the paper's zero start and
-   log-uniform random ones, normalised gains);
+   log-uniform random ones, normalised gains; by the refinement's own program where it runs in
+   tiles, :func:`search_values`);
 2. *refine*: projected Gauss-Newton (:mod:`sostiae_jax.gauss_newton`) from the zero start and the
    ``refine - 1`` best others, on the search grid;
 3. *rank on the grid that decides*: the refined candidates are evaluated on the reporting grid,
@@ -104,7 +105,8 @@ def _lane_problems(group: Group) -> np.ndarray:
 #: in blocks of points of one shape (the last padded by repeating its last point): the 64
 #: screened points of the 264-case grid (288 lanes, 18432 in all) took 180 ms in one call and
 #: 82-90 ms in calls of 1152-2304 lanes (4-8 points), whose responses stay in cache
-#: (``benchmarks/step_timing.py --screen``, 2026-12-15).
+#: (``benchmarks/step_timing.py --screen``, 2026-12-15). (A chunk whose refinement runs in
+#: tiles is now screened by the refinement's program instead, :func:`search_values`.)
 OBJECTIVE_LANES = 2048
 
 
