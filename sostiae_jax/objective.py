@@ -274,8 +274,7 @@ def lane_objective(row: GridArrays, theta, spec: KernelSpec):
 @jit(static_argnames=("spec",))
 def objective(arrays: GridArrays, theta, spec: KernelSpec):
     """The objective at theta ``(G, L, 3)`` -> ``(G, L)``; ``inf`` where it is not finite."""
-    blocks, ok = _blocks(arrays, theta, spec)
-    return _total(blocks, block_weights(arrays, spec), ok)
+    return primal_objective(arrays, theta, spec)
 
 
 class Linearisation(NamedTuple):

@@ -346,43 +346,31 @@ class _Refinement:
 
     def values(self, points: np.ndarray) -> np.ndarray:
         """The objective at points ``(S, P, 3)`` of every problem, ``(S, P)``, by the
-        evaluations' own program (single-lane problems on a grid without a model simulated
-        apart, see :func:`search_values`): four points per lane and call, in the slots of
-        theta and its three shifted points, in the evaluations' layout (tiles of lanes of one
-        point each, or the whole chunk at ``self.points`` points); the last call padded with
-        the last point."""
+        evaluations' own tile program (single-lane problems in tiles, on a grid without a
+        model simulated apart, see :func:`search_values`): four points per lane and call, in
+        the slots of theta and its three shifted points; the last call padded with the last
+        point."""
         count, problems = points.shape[0], self.chunk.size
-        per_call = 4 if self.in_tiles else 4 * self.points
-        calls = -(-count // per_call)
-        padded = np.concatenate([points, np.repeat(points[-1:], calls * per_call - count, 0)])
-        if self.in_tiles:
-            batch = self.chunk.groups[0].batch(self.role)
-            tiles = [
-                _Tile(batch, lanes, problems, self.lower, self.upper, self.tile_cache)
-                for lanes in pack_tiles(np.arange(problems), self.size)
-            ]
-            jobs: list[tuple[_Tile | None, int]] = [(t, k) for k in range(calls) for t in tiles]
-        else:
-            jobs = [(None, k) for k in range(calls)]
+        calls = -(-count // 4)
+        padded = np.concatenate([points, np.repeat(points[-1:], 4 * calls - count, axis=0)])
+        batch = self.chunk.groups[0].batch(self.role)
+        tiles = [
+            _Tile(batch, lanes, problems, self.lower, self.upper, self.tile_cache)
+            for lanes in pack_tiles(np.arange(problems), self.size)
+        ]
+        jobs = [(tile, k) for k in range(calls) for tile in tiles]
 
         def evaluate(job) -> np.ndarray:
             tile, k = job
-            block = padded[k * per_call : (k + 1) * per_call]  # (per_call, P, 3)
-            if tile is not None:
-                block = block[:, tile.lanes % problems]
-            block = block.reshape(4, -1, *block.shape[1:])  # theta's slot, the three others
-            args, keywords = self._call(block[0], tile, values_only=True, shifted=block[1:])
-            return np.asarray(linearise_step(*args, **keywords)[2])
+            block = padded[4 * k : 4 * k + 4, tile.lanes % problems]  # (4, tile lanes, 3)
+            args, keywords = self._call(block[:1], tile, values_only=True, shifted=block[1:, None])
+            return np.asarray(linearise_step(*args, **keywords)[2])  # (4, tile lanes)
 
         check()
-        out = np.empty((calls * per_call, problems))
+        out = np.empty((4 * calls, problems))
         outputs = run_calls([partial(evaluate, job) for job in jobs], self.pool)
         for (tile, k), value in zip(jobs, outputs, strict=True):
-            rows = slice(k * per_call, (k + 1) * per_call)
-            if tile is None:
-                out[rows] = value.reshape(per_call, problems)
-            else:
-                out[rows, tile.lanes % problems] = value.reshape(per_call, -1)
+            out[4 * k : 4 * k + 4, tile.lanes % problems] = value
         return out[:count]
 
     def warm(self) -> None:
@@ -446,15 +434,15 @@ def report_values(
     if not polish_ranks(chunk, options):
         return objective_values(chunk, "report", theta)
     points = theta.shape[0]
-    if _Refinement(chunk, "report", 1).in_tiles:
+    polish = _Refinement(chunk, "report", 1)  # the polish's own layout
+    if polish.in_tiles:
         evaluation = _Refinement(chunk, "report", points, tiles)
         every = np.ones(points * chunk.size, dtype=bool)  # padding too: the selection ranks it
         with _tile_pool(True) as evaluation.pool:
             f, _ = evaluation.evaluate(theta.reshape(-1, 3), every, values_only=True)
         return f.reshape(points, chunk.size)
-    whole = _Refinement(chunk, "report", 1)
     every = np.ones(chunk.size, dtype=bool)
-    return np.stack([whole.evaluate(point, every, values_only=True)[0] for point in theta])
+    return np.stack([polish.evaluate(point, every, values_only=True)[0] for point in theta])
 
 
 def refine(

@@ -280,6 +280,17 @@ def test_the_polish_program_gives_the_objective_alone_on_request():
     np.testing.assert_array_equal(np.asarray(f_on), np.asarray(f_plain))
     np.testing.assert_allclose(np.asarray(step_on), np.asarray(step_plain), rtol=1e-12)
     assert float(f_on[0]) == float(f[0]) and np.any(np.asarray(step_on)[0] != 0.0)
+    # on the search grid: the objective at theta and three other points given, a zero step
+    search = make_chunk(items, 2).groups[0].search
+    others = np.array([[[[0.5, 0.1, 0.0], [1.0, 1.0, 1.0]]], [[[2.0, 0.0, 0.2], [0.1, 0.2, 0.3]]]])
+    others = np.concatenate([others, others[:1] * 1.5])  # (3, 1, 2, 3)
+    args = (search.arrays, jnp.asarray(theta[:, :1].repeat(2, 1)), search.spec)
+    args += (jnp.asarray(search.weights), None, lower, upper)
+    f, step, values = linearise_step(*args, values_only=np.bool_(True), shifted=others)
+    points = np.concatenate([theta[:, :1].repeat(2, 1), others.reshape(3, 2, 3)])  # (4, 2, 3)
+    expected = np.asarray(objective(search.arrays, jnp.asarray(points), search.spec))
+    np.testing.assert_allclose(np.asarray(values), expected, rtol=1e-13)
+    assert np.all(np.asarray(step) == 0.0) and float(f[0]) == float(values[0, 0])
 
 
 def test_model_chain_links_the_samples_of_each_time_block_only():
