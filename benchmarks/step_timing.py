@@ -81,8 +81,8 @@ def main() -> None:
         for lanes in args.lanes or [shape[1]]:
             if lanes > shape[1]:
                 continue
-            sliced = _first_lanes(call_args, lanes)
-            times = _timed(functools.partial(original, *sliced, **kwargs), args.calls)
+            sliced, sliced_kwargs = _first_lanes(call_args, kwargs, lanes)
+            times = _timed(functools.partial(original, *sliced, **sliced_kwargs), args.calls)
             step = "Newton (polish)" if newton else "IRLS (refine)"
             print(
                 f"| {kind} | {steps} | {shape[0]} x {lanes} | {step} | "
@@ -107,7 +107,8 @@ def record_evaluations(set_name: str, whole: bool = False) -> dict:
     def recording(*call_args, **kwargs):
         arrays, theta, spec = call_args[:3]
         key = (spec.kind, spec.n_steps, tuple(theta.shape), bool(kwargs.get("newton", False)))
-        recorded.setdefault(key, (call_args, kwargs))
+        if not bool(kwargs.get("values_only", False)):  # the evaluations, not the screen or
+            recorded.setdefault(key, (call_args, kwargs))  # the ranking (the same programs)
         return original(*call_args, **kwargs)
 
     tiles = search.REFINE_TILE, search.POLISH_TILE, search.WHOLE_LANES
@@ -267,15 +268,18 @@ def screen(args) -> None:
             )
 
 
-def _first_lanes(call_args: tuple, lanes: int) -> tuple:
-    """``linearise_step``'s arguments for the first ``lanes`` lanes of each point."""
+def _first_lanes(call_args: tuple, kwargs: dict, lanes: int) -> tuple[tuple, dict]:
+    """``linearise_step``'s arguments and keywords for the first ``lanes`` lanes of each
+    point (the search grid's ``shifted`` points too)."""
     import jax
 
     arrays, theta, spec, weights, quadratic, lower, upper = call_args
     points, total = theta.shape[:2]
     if lanes == total:
-        return call_args
+        return call_args, kwargs
     index = np.concatenate([np.arange(lanes) + point * total for point in range(points)])
+    if kwargs.get("shifted") is not None:
+        kwargs = {**kwargs, "shifted": kwargs["shifted"][:, :, :lanes]}
     return (
         jax.tree_util.tree_map(lambda leaf: leaf[:lanes], arrays),
         theta[:, :lanes],
@@ -284,7 +288,7 @@ def _first_lanes(call_args: tuple, lanes: int) -> tuple:
         None if quadratic is None else quadratic[:, index],
         lower[index],
         upper[index],
-    )
+    ), kwargs
 
 
 if __name__ == "__main__":

@@ -67,6 +67,9 @@ __all__ = [
 #: most, none lower.
 POLISH_TOLERANCE = 1e-9
 POLISH_PATIENCE = 2
+#: The same for the refinement on the search grid (the defaults of :func:`refine`).
+REFINE_TOLERANCE = 1e-10
+REFINE_PATIENCE = 4
 #: Basin hopping scatters points around the best by factors in [1/HOP_SPREAD, HOP_SPREAD].
 HOP_SPREAD = 8.0
 
@@ -547,7 +550,9 @@ def _refine_best(chunk: Chunk, options: TuneOptions, points: np.ndarray, count: 
     loss = search_values(chunk, options, points)
     best = np.argsort(loss, axis=0, kind="stable")[:count]
     theta = points[best, np.arange(chunk.size)[None, :]]
-    refined, _, evaluations = refine(chunk, "search", theta, options.iterations)
+    refined, _, evaluations = refine(
+        chunk, "search", theta, options.iterations, REFINE_TOLERANCE, REFINE_PATIENCE
+    )
     return refined, report_values(chunk, options, refined, tiles), evaluations
 
 
@@ -592,7 +597,9 @@ def search_chunk(chunk: Chunk, options: TuneOptions) -> SearchOutcome:
     best = np.argsort(screen_loss[1:], axis=0, kind="stable")[: refine_count - 1] + 1
     pick = np.concatenate([np.zeros((1, chunk.size), dtype=int), best], axis=0)  # (R, P)
     theta = screened[pick, np.arange(chunk.size)[None, :]]
-    refined, _, evaluations = refine(chunk, "search", theta, options.iterations)
+    refined, _, evaluations = refine(
+        chunk, "search", theta, options.iterations, REFINE_TOLERANCE, REFINE_PATIENCE
+    )
     tiles: dict = {}  # the reporting grid's placed tiles, shared by the ranking and polish
     decided = report_values(chunk, options, refined, tiles)  # (R, P) on the grid that decides
     # value: the chosen point's objective on the reporting grid

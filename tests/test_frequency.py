@@ -451,3 +451,24 @@ def test_zero_and_non_finite_gains_give_inf_never_nan():
     for name in m._fields:
         assert np.all(getattr(m, name)[1:] == math.inf), name
     assert result.conclusive.tolist() == [True, False, False, False]
+
+
+def test_the_grid_refinement_merges_its_points_into_each_row_in_order():
+    # only the rows given new points are re-sorted (margins._refine_grid): every row comes out
+    # sorted, with the lattice and the new points in it, and the right R at each point
+    loop = _loop(CONTINUOUS + SAMPLED)
+    omega, valid, _ = margins._margin_grid(
+        loop, TS, frequency.POINTS_PER_DECADE, *frequency.MARGIN_DECADES
+    )
+    rational = frequency._rational(loop, omega)
+    merged, merged_valid, merged_r = margins._refine_grid(loop, omega, valid, rational)
+    grown = [row for row in range(loop.batch) if merged_valid[row].sum() > valid[row].sum()]
+    assert 0 < len(grown) < loop.batch  # some rows refined, some not
+    for row in range(loop.batch):
+        points = merged[row][merged_valid[row]]
+        assert np.all(np.diff(points) > 0), row
+        assert set(omega[row][valid[row]]) <= set(points), row
+        assert np.all(merged[row][~merged_valid[row]] == omega[row, -1]), row  # padding last
+        assert np.flatnonzero(~merged_valid[row]).min(initial=merged.shape[1]) >= points.size
+        expected = frequency._rational(frequency._subset(loop, np.array([row])), points[None])
+        np.testing.assert_allclose(merged_r[row][merged_valid[row]], expected[0], rtol=1e-13)
