@@ -1,14 +1,17 @@
-"""A host stage of a tuned run, timed alone (issue 15): the report, or the chunks' arrays.
+"""A host stage of a tuned run, timed alone (issue 15): the report, its margins, or the chunks'
+arrays.
 
     python benchmarks/report_timing.py                        # this checkout, set (a)
     PYTHONPATH=/tmp/other python benchmarks/report_timing.py  # another checkout's package
     python benchmarks/report_timing.py --set b --repeat 11
     python benchmarks/report_timing.py --stage make_chunk
+    python benchmarks/report_timing.py --stage margins --repeat 21
 
 A first ``tune_cases`` call on set (a) (or b) of ``throughput.py`` records the arguments of
 every call of the stage: ``runner.report_chunk`` (each chunk's arrays and the gains its search
-chose: arrays -> results) or ``runner.make_chunk`` (prepared problems -> a chunk's padded
-arrays on the device); the script then runs those calls again ``--repeat`` times and reports
+chose: arrays -> results), ``margins.margins`` (the report's batched margins of each group's
+loops at their gains) or ``runner.make_chunk`` (prepared problems -> a chunk's padded arrays on
+the device); the script then runs those calls again ``--repeat`` times and reports
 the minimum and the median of their total, and a digest of what they made (the report: every
 reported figure, objective, IAE, step figures, margins, peak control, stability, status; the
 chunks: every array), so that two checkouts can be compared for speed and for identical
@@ -66,28 +69,32 @@ def _chunk_digest(chunks) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--set", default="a", choices=["a", "b"])
-    parser.add_argument("--stage", default="report_chunk", choices=["report_chunk", "make_chunk"])
+    parser.add_argument(
+        "--stage", default="report_chunk", choices=["report_chunk", "margins", "make_chunk"]
+    )
     parser.add_argument("--repeat", type=int, default=7, help="timed runs of the stage")
     args = parser.parse_args()
     os.environ.setdefault("SOSTIAE_JAX_CACHE_DIR", "")
     import throughput
 
     import sostiae_jax as sj
-    import sostiae_jax.runner as runner
+    import sostiae_jax.margins
+    import sostiae_jax.runner
 
+    module = sostiae_jax.margins if args.stage == "margins" else sostiae_jax.runner
     cases = throughput._cases(throughput.SETS[args.set][1]())
     recorded = []
-    original = getattr(runner, args.stage)
+    original = getattr(module, args.stage)
 
     def recording(*call_args, **kwargs):
         recorded.append((call_args, kwargs))
         return original(*call_args, **kwargs)
 
-    setattr(runner, args.stage, recording)
+    setattr(module, args.stage, recording)
     try:
         sj.tune_cases(cases)
     finally:
-        setattr(runner, args.stage, original)
+        setattr(module, args.stage, original)
     times = []
     for _ in range(args.repeat):
         t0 = time.perf_counter()
@@ -100,6 +107,10 @@ def main() -> None:
     if args.stage == "report_chunk":
         made = f"{sum(len(report) for report in outputs)} results"
         digest = _digest([r for report in outputs for r in report])
+    elif args.stage == "margins":
+        made = f"margins of {sum(len(m.ms) for m in outputs)} loops"
+        digest = hashlib.sha256(repr([tuple(map(tuple, m)) for m in outputs]).encode()).hexdigest()
+        digest = digest[:16]
     else:
         made = f"{len(outputs)} chunks"
         digest = _chunk_digest(outputs)

@@ -94,7 +94,7 @@ def _count_evaluations(counts: dict) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("configs", nargs="+", help="JSON objects of module.NAME: value")
-    parser.add_argument("--set", default="a", choices=["a", "b"])
+    parser.add_argument("--set", default="a", choices=["a", "b", "c"])
     parser.add_argument("--repeat", type=int, default=3, help="timed rounds (default 3)")
     args = parser.parse_args()
     configs = []

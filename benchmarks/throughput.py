@@ -94,7 +94,47 @@ def set_a(count: int = 264) -> list:
     return _cases((rows * (count // len(rows) + 1))[:count])
 
 
-SETS = {"a": ("a: paper plants x Ts/PO grid", rows_a), "b": ("b: mixed family", rows_b)}
+#: Set (c), for checks of the search's quality rather than of its speed: loops the paper's
+#: plants leave out (unstable, non-minimum-phase, integrating, lightly damped, order 8, dead
+#: time, time scales from 0.01 to 100 s), as ``(num, den, delay, Ts, structure)``, x PO {2, 10}.
+HARD_PLANTS = [
+    ([1], [1, -1], 0.2, 3.0, "PI"),  # unstable FOPDT
+    ([1], [1, 1, -2], 0.0, 2.0, "PID"),  # 1/((s-1)(s+2))
+    ([-1, 1], [1, 3, 3, 1], 0.0, 8.0, "PID"),  # (1-s)/(s+1)^3
+    ([-2, 1], [1, 2, 1], 0.0, 12.0, "PID"),  # (1-2s)/(s+1)^2
+    ([1], [1, 1, 0], 0.0, 5.0, "PID"),  # 1/(s(s+1))
+    ([1], [1, 0], 0.5, 6.0, "PI"),  # e^-0.5s/s
+    ([1], [1, 8, 28, 56, 70, 56, 28, 8, 1], 0.0, 30.0, "PID"),  # 1/(s+1)^8
+    ([1], [1, 0.1, 1], 0.0, 20.0, "PID"),  # 1/(s^2+0.1s+1)
+    ([1], [1e-6, 3e-4, 3e-2, 1], 0.0, 0.05, "PID"),  # 1/(0.01s+1)^3
+    ([1], [0.01, 1], 0.01, 0.06, "PI"),  # e^-0.01s/(0.01s+1)
+    ([1], [1e4, 200, 1], 0.0, 500.0, "PID"),  # 1/(100s+1)^2
+    ([1], [100, 1], 30.0, 300.0, "PI"),  # e^-30s/(100s+1)
+]
+
+
+def rows_c() -> list[dict]:
+    """Set (c): :data:`HARD_PLANTS` x PO {2, 10}."""
+    return [
+        {
+            "num": num,
+            "den": den,
+            "delay": delay,
+            "ts": ts,
+            "po": po,
+            "structure": structure,
+            "name": f"c{index}",
+        }
+        for index, (num, den, delay, ts, structure) in enumerate(HARD_PLANTS)
+        for po in (2.0, 10.0)
+    ]
+
+
+SETS = {
+    "a": ("a: paper plants x Ts/PO grid", rows_a),
+    "b": ("b: mixed family", rows_b),
+    "c": ("c: hard loops (quality checks)", rows_c),
+}
 
 
 def baseline_sample(name: str, rows: list[dict], seed: int = 0) -> list[int]:

@@ -250,8 +250,9 @@ def _refine_grid(
         rational = np.concatenate([rational, extra_r], axis=1)
         valid = np.concatenate([valid, extra_valid], axis=1)
         # only the rows given new points need sorting (the others' padding, their last point
-        # repeated, already sorts last): 11 of the 264-case grid's rows, its margins 97 ->
-        # 60 ms; padding sorts beside the last lattice point: kept invalid, after the valid
+        # repeated, already sorts last): 11 of the 264-case grid's 288, its margins 69 -> 58-62
+        # ms (min of 21, benchmarks/report_timing.py --stage margins), the same bits; padding
+        # sorts beside the last lattice point: kept invalid, after the valid points
         rows = np.unique(cases)
         order = np.argsort(omega[rows], axis=1, kind="stable")
         omega[rows] = np.take_along_axis(omega[rows], order, axis=1)
