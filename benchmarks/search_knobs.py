@@ -10,14 +10,16 @@ package) to the value the constant takes for that configuration's runs (lists be
 field instead (``{"options.iterations": 20}``). The configurations run one after another,
 ``--repeat`` rounds after a first (compiling) one, all in this process, so the VM's drift hits
 them alike; the script reports per configuration the minimum and median wall time and process
-CPU time of the second and later calls of ``tune_cases`` on set (a) or (b) of ``throughput.py``,
-the refinement's and the polish's evaluations (calls and lane-evaluations), how its objectives
-compare with the first configuration's, and in how many cases the gains and the objective are
-bit-identical to the first's. Only constants that the package reads at call time take effect
-(those of :mod:`sostiae_jax.search` and :mod:`sostiae_jax.batching` do). A constant read only
-while a program is traced (``gauss_newton.MODEL_ALPHAS``, the kernels' block sizes) does *not*
-take effect: the programs compiled for the first configuration are reused, whatever the
-constant's value; compare those with ``versions.py`` on patched checkouts.
+CPU time of the second and later calls of ``tune_cases`` on set (a), (b) or (c) of
+``throughput.py``, the refinement's and the polish's evaluations (calls and lane-evaluations),
+how its objectives compare with the first configuration's, and in how many cases the gains and
+the objective are bit-identical to the first's, and on set (a) the gains of the paper's Table 1
+cases (Ts 2.5 s, PO 1 %) to the four decimals the paper gives. Only constants that the package
+reads at call time take effect (those of :mod:`sostiae_jax.search` and
+:mod:`sostiae_jax.batching` do). A constant read only while a program is traced
+(``gauss_newton.MODEL_ALPHAS``, the kernels' block sizes) does *not* take effect: the programs
+compiled for the first configuration are reused, whatever the constant's value; compare those
+with ``versions.py`` on patched checkouts.
 """
 
 from __future__ import annotations
@@ -154,6 +156,17 @@ def main() -> None:
             f"{(rel < -1e-6).sum()}, {rel.min():+.1e} | {same.sum()} of {same.size} | "
             f"{objectives[i].sum():.6f} |"
         )
+    if args.set == "a":  # the paper's Table 1 cases, whose gains it gives to 4 decimals
+        rows = throughput.rows_a()
+        table = [k for k, r in enumerate(rows) if r["ts"] == 2.5 and r["po"] == 1.0]
+        print(
+            "\nTable 1's cases (Ts 2.5 s, PO 1 %; the paper: 0.8218 / 1.3517 / 0, "
+            "2.2108 / 1.1993 / 0.5475, 2.8653 / 1.1718 / 2.6221)\n\n"
+            "| configuration | 1/(s+1) | 1/(s+1)^2 | 1/(s+1)^3 |\n|---|---|---|---|"
+        )
+        for i, config in enumerate(configs):
+            cells = [" / ".join(f"{g:.4f}" for g in gains[i][k]) for k in table]
+            print(f"| `{json.dumps(config)}` | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
