@@ -19,10 +19,11 @@ restart is logged as a warning by the ``sostiae_jax.runner`` logger). Dask rerun
 a dead worker itself. An executor the caller owns is never restarted: its errors propagate.
 
 Threads. A chunk is a loop of short jitted calls with NumPy work between them, and a small
-chunk's calls (a few dozen lanes, thousands of time steps) keep one core busy, not two; so this
-process runs :data:`THREADS` chunks at once (JAX releases the GIL while a program runs, and the
-compiled programs are shared). The chunks are cut as for one thread and each is the same
-computation, so the results do not depend on ``threads`` (bit-identical; ``tests/test_runner.py``).
+chunk's calls (a few dozen lanes, thousands of time steps) keep less than one core busy; so this
+process runs :data:`THREADS` chunks at once, at most one more than the machine's cores (JAX
+releases the GIL while a program runs, and the compiled programs are shared). The chunks are
+cut as for one thread and each is the same computation, so the results do not depend on
+``threads`` (bit-identical; ``tests/test_runner.py``).
 
 Compiling ahead. A chunk's first run in a process traces, lowers and compiles its programs
 stage by stage; those of its stages on the reporting grid (the ranking, the polish, the
@@ -141,12 +142,17 @@ def _compiled_ahead(chunk: Chunk, options: TuneOptions) -> Iterator[None]:
         thread.join()
 
 
-#: Chunks run at once in this process by default (at most the machine's cores): set (b) of
-#: ``benchmarks/throughput.py`` (38 cases in 3 chunks), one thread against two in fresh
-#: processes (``benchmarks/versions.py --set b``, 2026-12-15, 2 cores): first call (compiles
-#: included) 21.7 / 17.6 -> 14.0 / 14.5 s, second call 1.26 / 1.03 -> 0.68 / 0.70 s; 4096 cases
-#: of set (a) 47.5 -> 36.2 s; the results bit-identical (``benchmarks/README.md``).
-THREADS = 2
+#: Chunks run at once in this process by default (at most one more than the machine's cores):
+#: set (b) of ``benchmarks/throughput.py`` (38 cases in 3 chunks), one thread against two in
+#: fresh processes (``benchmarks/versions.py --set b``, 2026-12-15, 2 cores): first call
+#: (compiles included) 21.7 / 17.6 -> 14.0 / 14.5 s, second call 1.26 / 1.03 -> 0.68 / 0.70 s;
+#: 4096 cases of set (a) 47.5 -> 36.2 s. Three threads on those 2 cores (2026-12-16): its
+#: second call 0.63 / 0.65, 0.64 / 0.67 -> 0.57 / 0.60, 0.54 / 0.59 s (min / median of 10,
+#: ``benchmarks/search_knobs.py '{"runner.THREADS": 2}' '{}' --set b``), its first call within
+#: noise (11.6 / 12.8 / 11.6 -> 11.6 / 13.2 / 11.3 s, ``versions.py --set b --once``), 4096
+#: cases of set (a) as fast (28.8 / 28.6 -> 29.2 / 26.5 s) with 1.7 -> 1.8 GB; the results
+#: bit-identical throughout (``benchmarks/README.md``).
+THREADS = 3
 
 
 def _run_problems(problems: Sequence[Problem], options: TuneOptions) -> list[Any]:
@@ -214,8 +220,9 @@ def tune_problems(
 ) -> list[Any]:
     """Tune ``problems`` in chunks; results in input order (see the module docstring).
 
-    ``threads``: chunks run at once in this process (default :data:`THREADS`, at most the
-    machine's cores; ``1`` runs them one after another); the results are the same for any.
+    ``threads``: chunks run at once in this process (default :data:`THREADS`, at most one more
+    than the machine's cores; ``1`` runs them one after another); the results are the same for
+    any.
 
     ``workers > 1`` runs chunks in that many spawned processes (each compiles its own programs,
     so this pays off on long runs and on machines with more cores than one XLA computation
@@ -291,7 +298,7 @@ def _threads(threads: int | None, workers: int, executor: Executor | None) -> in
     """The number of threads to run chunks on in this process (checked)."""
     elsewhere = workers != 1 or executor is not None
     if threads is None:
-        return 1 if elsewhere else max(1, min(THREADS, os.cpu_count() or 1))
+        return 1 if elsewhere else max(1, min(THREADS, (os.cpu_count() or 1) + 1))
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads={threads!r}: must be a positive integer")
     if threads > 1 and elsewhere:

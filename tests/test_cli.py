@@ -132,7 +132,8 @@ def test_the_help_states_the_runners_default_threads(capsys):
     from sostiae_jax.runner import THREADS
 
     assert main(["tune-batch", "--help"]) == 0
-    assert f"(default {THREADS}, at most the cores" in " ".join(capsys.readouterr().out.split())
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"(default {THREADS}, at most one more than the cores" in text
 
 
 # --- tune -----------------------------------------------------------------------------------
@@ -336,10 +337,11 @@ def test_interrupted_tune_batch_exits_130_keeps_rows_and_resumes(tmp_path):
 
     from reference import start_held
 
-    cases = tmp_path / "cases.csv"  # chunks of one case: the run holds after two of four
-    cases.write_text("num,den,ts,po,structure\n" + "1,1 2 1,2.5,5,PI\n" * 4)
-    output = tmp_path / "out.csv"
+    cases = tmp_path / "cases.csv"  # chunks of one case: the run holds after two of four,
+    cases.write_text("num,den,ts,po,structure\n" + "1,1 2 1,2.5,5,PI\n" * 4)  # two threads
+    output = tmp_path / "out.csv"  # (with three, the third chunk runs beside the first two)
     args = ["tune-batch", str(cases), "-o", str(output), "--starts", "4", "--chunk-size", "1"]
+    args += ["--threads", "2"]
     process = start_held(args, hold=2)
     process.send_signal(signal.SIGINT)
     assert process.wait(timeout=120) == 130

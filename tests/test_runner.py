@@ -95,10 +95,12 @@ def test_on_threads_a_failing_chunk_keeps_what_the_other_finishes(serial, monkey
     assert not [t for t in threading.enumerate() if t.name.startswith("sostiae-jax")]
 
 
-def test_the_default_is_threads_in_this_process_up_to_the_cores(monkeypatch):
-    assert runner._threads(None, 1, None) == min(runner.THREADS, os.cpu_count() or 1)
+def test_the_default_is_threads_in_this_process_up_to_one_more_than_the_cores(monkeypatch):
+    assert runner._threads(None, 1, None) == min(runner.THREADS, (os.cpu_count() or 1) + 1)
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
-    assert runner._threads(None, 1, None) == 1
+    assert runner._threads(None, 1, None) == 2
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    assert runner._threads(None, 1, None) == runner.THREADS
     assert runner._threads(None, 2, None) == 1  # the workers' processes run one chunk each
     assert runner._threads(3, 1, None) == 3  # as asked
 
