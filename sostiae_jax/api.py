@@ -47,8 +47,8 @@ def tune_cases(
     range(4)]``); ``executor`` submits them to any ``concurrent.futures.Executor`` you own (for
     example ``distributed.Client(...).get_executor()``), which is never shut down here. In this
     process chunks run on ``threads`` threads (default :data:`sostiae_jax.runner.THREADS`, at
-    most one more than the machine's cores; the results do not depend on it). See
-    :mod:`sostiae_jax.runner`.
+    most the machine's cores, one more for many small chunks; the results do not depend on
+    it). See :mod:`sostiae_jax.runner`.
     """
     if options is not None and not isinstance(options, TuneOptions):
         raise ValueError(f"options: pass a TuneOptions, got {type(options).__name__}")

@@ -90,8 +90,9 @@ def _add_running(parser: argparse.ArgumentParser, parallel: bool = True) -> None
             type=int,
             default=None,
             metavar="N",
-            help="tune N chunks at once in this process (default 3, at most one more than the "
-            "cores; the results do not depend on it); not with --workers or --scheduler",
+            help="tune N chunks at once in this process (default 2, at most the cores; one more "
+            "for many chunks of at most 64 cases; the results do not depend on it); not with "
+            "--workers or --scheduler",
         )
     bar = group.add_mutually_exclusive_group()
     bar.add_argument(

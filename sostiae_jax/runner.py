@@ -20,8 +20,9 @@ a dead worker itself. An executor the caller owns is never restarted: its errors
 
 Threads. A chunk is a loop of short jitted calls with NumPy work between them, and a small
 chunk's calls (a few dozen lanes, thousands of time steps) keep less than one core busy; so this
-process runs :data:`THREADS` chunks at once, at most one more than the machine's cores (JAX
-releases the GIL while a program runs, and the compiled programs are shared). The chunks are
+process runs :data:`THREADS` chunks at once, at most the machine's cores, and one more where
+every chunk is small (:data:`SMALL_CHUNK`; JAX releases the GIL while a program runs, and the
+compiled programs are shared). The chunks are
 cut as for one thread and each is the same computation, so the results do not depend on
 ``threads`` (bit-identical; ``tests/test_runner.py``).
 
@@ -142,17 +143,21 @@ def _compiled_ahead(chunk: Chunk, options: TuneOptions) -> Iterator[None]:
         thread.join()
 
 
-#: Chunks run at once in this process by default (at most one more than the machine's cores):
-#: set (b) of ``benchmarks/throughput.py`` (38 cases in 3 chunks), one thread against two in
-#: fresh processes (``benchmarks/versions.py --set b``, 2026-12-15, 2 cores): first call
-#: (compiles included) 21.7 / 17.6 -> 14.0 / 14.5 s, second call 1.26 / 1.03 -> 0.68 / 0.70 s;
-#: 4096 cases of set (a) 47.5 -> 36.2 s. Three threads on those 2 cores (2026-12-16): its
-#: second call 0.63 / 0.65, 0.64 / 0.67 -> 0.57 / 0.60, 0.54 / 0.59 s (min / median of 10,
-#: ``benchmarks/search_knobs.py '{"runner.THREADS": 2}' '{}' --set b``), its first call within
-#: noise (11.6 / 12.8 / 11.6 -> 11.6 / 13.2 / 11.3 s, ``versions.py --set b --once``), 4096
-#: cases of set (a) as fast (28.8 / 28.6 -> 29.2 / 26.5 s) with 1.7 -> 1.8 GB; the results
-#: bit-identical throughout (``benchmarks/README.md``).
-THREADS = 3
+#: Chunks run at once in this process by default (at most the machine's cores): set (b) of
+#: ``benchmarks/throughput.py`` (38 cases in 3 chunks), one thread against two in fresh
+#: processes (``benchmarks/versions.py --set b``, 2026-12-15, 2 cores): first call (compiles
+#: included) 21.7 / 17.6 -> 14.0 / 14.5 s, second call 1.26 / 1.03 -> 0.68 / 0.70 s; 4096 cases
+#: of set (a) 47.5 -> 36.2 s; the results bit-identical (``benchmarks/README.md``).
+THREADS = 2
+#: A run whose chunks all have at most this many problems, and more chunks than
+#: :data:`THREADS`, runs one chunk more at once: such a chunk's calls keep less than one core
+#: busy. Set (b) (chunks of 18, 12 and 8 problems) on 3 threads against 2 (2 cores,
+#: 2026-12-16): its second call 0.63 / 0.65, 0.64 / 0.67 -> 0.57 / 0.60, 0.54 / 0.59 s (min /
+#: median of 10, ``benchmarks/search_knobs.py``), its first call within noise (11.6 / 12.8 /
+#: 11.6 -> 11.6 / 13.2 / 11.3 s, ``versions.py --set b --once``), bit-identical. Chunks of 512
+#: gain nothing from it (4096 cases of set (a): 28.8 / 28.6 -> 29.2 / 26.5 s) and hold more
+#: memory (16384 cases: 3.1 -> 3.7 GB peak), so big chunks keep :data:`THREADS`.
+SMALL_CHUNK = 64
 
 
 def _run_problems(problems: Sequence[Problem], options: TuneOptions) -> list[Any]:
@@ -220,9 +225,9 @@ def tune_problems(
 ) -> list[Any]:
     """Tune ``problems`` in chunks; results in input order (see the module docstring).
 
-    ``threads``: chunks run at once in this process (default :data:`THREADS`, at most one more
-    than the machine's cores; ``1`` runs them one after another); the results are the same for
-    any.
+    ``threads``: chunks run at once in this process (default :data:`THREADS`, at most the
+    machine's cores, one more for many small chunks, see :data:`SMALL_CHUNK`; ``1`` runs them
+    one after another); the results are the same for any.
 
     ``workers > 1`` runs chunks in that many spawned processes (each compiles its own programs,
     so this pays off on long runs and on machines with more cores than one XLA computation
@@ -252,7 +257,8 @@ def tune_problems(
                 "workers (e.g. LocalCluster(env=...) or the nanny's environ config; see "
                 "sostiae_jax.cluster); worker_env is for workers=N"
             )
-    threads = _threads(threads, workers, executor)
+    asked = threads
+    threads = _threads(threads, workers, executor)  # (checked before any work)
     if worker_env is not None and len(worker_env) != workers:
         raise ValueError(
             f"worker_env: give one mapping per worker ({workers}), got {len(worker_env)}"
@@ -260,6 +266,7 @@ def tune_problems(
     prepared = [prepare(problem, options) for problem in problems]
     parallel = workers if executor is None else _parallelism(executor)
     chunks = plan_chunks(prepared, options.chunk_size, parallel)
+    threads = _threads(asked, workers, executor, chunks)
     results: list[Any] = [None] * len(prepared)
     bar = None
     if progress:
@@ -294,11 +301,23 @@ def tune_problems(
     return results
 
 
-def _threads(threads: int | None, workers: int, executor: Executor | None) -> int:
-    """The number of threads to run chunks on in this process (checked)."""
+def _threads(
+    threads: int | None,
+    workers: int,
+    executor: Executor | None,
+    chunks: Sequence[Sequence[int]] | None = None,
+) -> int:
+    """The number of threads to run ``chunks`` on in this process (checked): by default
+    :data:`THREADS`, at most the machine's cores, and one more where there are more chunks
+    than that and none has more than :data:`SMALL_CHUNK` problems."""
     elsewhere = workers != 1 or executor is not None
     if threads is None:
-        return 1 if elsewhere else max(1, min(THREADS, (os.cpu_count() or 1) + 1))
+        if elsewhere:
+            return 1
+        base = max(1, min(THREADS, os.cpu_count() or 1))
+        if chunks and len(chunks) > base and max(map(len, chunks)) <= SMALL_CHUNK:
+            return base + 1
+        return base
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads={threads!r}: must be a positive integer")
     if threads > 1 and elsewhere:

@@ -133,7 +133,7 @@ def test_the_help_states_the_runners_default_threads(capsys):
 
     assert main(["tune-batch", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert f"(default {THREADS}, at most one more than the cores" in text
+    assert f"(default {THREADS}, at most the cores; one more for many chunks of at most" in text
 
 
 # --- tune -----------------------------------------------------------------------------------

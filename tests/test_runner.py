@@ -95,14 +95,44 @@ def test_on_threads_a_failing_chunk_keeps_what_the_other_finishes(serial, monkey
     assert not [t for t in threading.enumerate() if t.name.startswith("sostiae-jax")]
 
 
-def test_the_default_is_threads_in_this_process_up_to_one_more_than_the_cores(monkeypatch):
-    assert runner._threads(None, 1, None) == min(runner.THREADS, (os.cpu_count() or 1) + 1)
+def test_the_default_is_threads_in_this_process_up_to_the_cores(monkeypatch):
+    assert runner._threads(None, 1, None) == min(runner.THREADS, os.cpu_count() or 1)
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
-    assert runner._threads(None, 1, None) == 2
+    assert runner._threads(None, 1, None) == 1
     monkeypatch.setattr(os, "cpu_count", lambda: 64)
     assert runner._threads(None, 1, None) == runner.THREADS
     assert runner._threads(None, 2, None) == 1  # the workers' processes run one chunk each
     assert runner._threads(3, 1, None) == 3  # as asked
+
+
+def test_many_small_chunks_run_one_more_at_once(monkeypatch):
+    # more chunks than threads, none over SMALL_CHUNK problems: one more thread by default
+    small = [[0, 1], [2, 3], [4, 5]]
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert runner._threads(None, 1, None, small) == 3
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert runner._threads(None, 1, None, small) == 2
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert runner._threads(None, 1, None, small[:2]) == 2  # no more chunks than threads
+    big = [list(range(runner.SMALL_CHUNK + 1)), [0], [1]]
+    assert runner._threads(None, 1, None, big) == 2  # a big chunk: the cores' worth only
+    assert runner._threads(1, 1, None, small) == 1  # as asked
+    assert runner._threads(None, 2, None, small) == 1  # the workers' processes: one each
+
+
+def test_a_run_of_small_chunks_uses_the_extra_thread(serial, monkeypatch):
+    # CHUNKS: two chunks of two; with one core's worth of threads, the run takes a second
+    seen = []
+    real = runner._threads
+
+    def recording(*args):
+        seen.append(real(*args))
+        return seen[-1]
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(runner, "_threads", recording)
+    assert_identical(sj.tune_cases(CASES, OPTIONS), serial)
+    assert seen == [1, 2]  # (checked before any work, then for the planned chunks)
 
 
 def test_two_workers_give_the_results_of_one_process(serial):
