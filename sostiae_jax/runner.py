@@ -22,9 +22,8 @@ Threads. A chunk is a loop of short jitted calls with NumPy work between them, a
 chunk's calls (a few dozen lanes, thousands of time steps) keep less than one core busy; so this
 process runs :data:`THREADS` chunks at once, at most the machine's cores, and one more where
 every chunk is small (:data:`SMALL_CHUNK`; JAX releases the GIL while a program runs, and the
-compiled programs are shared). The chunks are
-cut as for one thread and each is the same computation, so the results do not depend on
-``threads`` (bit-identical; ``tests/test_runner.py``).
+compiled programs are shared). The chunks are cut as for one thread and each is the same
+computation, so the results do not depend on ``threads`` (bit-identical; ``tests/test_runner.py``).
 
 Compiling ahead. A chunk's first run in a process traces, lowers and compiles its programs
 stage by stage; those of its stages on the reporting grid (the ranking, the polish, the

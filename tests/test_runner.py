@@ -122,17 +122,23 @@ def test_many_small_chunks_run_one_more_at_once(monkeypatch):
 
 def test_a_run_of_small_chunks_uses_the_extra_thread(serial, monkeypatch):
     # CHUNKS: two chunks of two; with one core's worth of threads, the run takes a second
-    seen = []
-    real = runner._threads
+    seen, ran = [], []
+    real, real_chunk = runner._threads, runner.run_chunk
 
     def recording(*args):
         seen.append(real(*args))
         return seen[-1]
 
+    def chunk_recording(items, options):
+        ran.append(threading.current_thread().name)
+        return real_chunk(items, options)
+
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
     monkeypatch.setattr(runner, "_threads", recording)
+    monkeypatch.setattr(runner, "run_chunk", chunk_recording)
     assert_identical(sj.tune_cases(CASES, OPTIONS), serial)
     assert seen == [1, 2]  # (checked before any work, then for the planned chunks)
+    assert len(ran) == 2 and all(name.startswith("sostiae-jax") for name in ran)  # the pool's
 
 
 def test_two_workers_give_the_results_of_one_process(serial):
