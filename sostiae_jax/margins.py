@@ -254,8 +254,9 @@ def _refine_grid(
         # ms (min of 21, benchmarks/report_timing.py --stage margins), the same bits; padding
         # sorts beside the last lattice point: kept invalid, after the valid points
         rows = np.unique(cases)
-        order = np.argsort(omega[rows], axis=1, kind="stable")
-        omega[rows] = np.take_along_axis(omega[rows], order, axis=1)
+        block = omega[rows]
+        order = np.argsort(block, axis=1, kind="stable")
+        omega[rows] = np.take_along_axis(block, order, axis=1)
         rational[rows] = np.take_along_axis(rational[rows], order, axis=1)
         valid[rows] = np.take_along_axis(valid[rows], order, axis=1)
     return omega, valid, rational

@@ -256,8 +256,7 @@ def tune_problems(
                 "workers (e.g. LocalCluster(env=...) or the nanny's environ config; see "
                 "sostiae_jax.cluster); worker_env is for workers=N"
             )
-    asked = threads
-    threads = _threads(threads, workers, executor)  # (checked before any work)
+    _threads(threads, workers, executor)  # checked before any work (the default needs chunks)
     if worker_env is not None and len(worker_env) != workers:
         raise ValueError(
             f"worker_env: give one mapping per worker ({workers}), got {len(worker_env)}"
@@ -265,7 +264,7 @@ def tune_problems(
     prepared = [prepare(problem, options) for problem in problems]
     parallel = workers if executor is None else _parallelism(executor)
     chunks = plan_chunks(prepared, options.chunk_size, parallel)
-    threads = _threads(asked, workers, executor, chunks)
+    threads = _threads(threads, workers, executor, chunks)
     results: list[Any] = [None] * len(prepared)
     bar = None
     if progress:
