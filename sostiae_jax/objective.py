@@ -345,12 +345,17 @@ def linearisation(arrays: GridArrays, theta, spec: KernelSpec, f=None):
     return linearisation_values(arrays, theta, spec, f)[0]
 
 
+def fd_steps(theta, xp=jnp):
+    """The forward differences' step per gain, ``FD_STEP max(1, |theta_i|)``."""
+    return FD_STEP * xp.maximum(1.0, xp.abs(theta))
+
+
 def shifted_points(theta):
     """The three points ``(3, G, L, 3)`` of the forward differences at theta ``(G, L, 3)``:
     ``theta + FD_STEP max(1, |theta_i|) e_i`` (NumPy or JAX arrays; the same values either
     way: one product by 1 or 0 and one sum per entry)."""
     xp = jnp if isinstance(theta, jax.Array) else np
-    step = FD_STEP * xp.maximum(1.0, xp.abs(theta))
+    step = fd_steps(theta, xp)
     eye = xp.eye(3, dtype=theta.dtype)
     return xp.stack([theta + step * eye[i] for i in range(3)])
 
@@ -364,7 +369,7 @@ def linearisation_values(arrays: GridArrays, theta, spec: KernelSpec, f=None, sh
     groups, count = theta.shape[:2]
     if spec.model_steps and f is None:
         f = primal_objective(arrays, theta, spec)
-    step = FD_STEP * jnp.maximum(1.0, jnp.abs(theta))
+    step = fd_steps(theta)
     if shifted is None:
         shifted = shifted_points(theta)
     points = jnp.concatenate([theta[None], shifted]).reshape(4 * groups, count, 3)

@@ -67,7 +67,8 @@ __all__ = [
 #: most, none lower.
 POLISH_TOLERANCE = 1e-9
 POLISH_PATIENCE = 2
-#: The same for the refinement on the search grid (the defaults of :func:`refine`).
+#: The same for the refinement on the search grid (:func:`refine`'s defaults, read at call
+#: time).
 REFINE_TOLERANCE = 1e-10
 REFINE_PATIENCE = 4
 #: Basin hopping scatters points around the best by factors in [1/HOP_SPREAD, HOP_SPREAD].
@@ -245,18 +246,10 @@ class _Refinement:
     def __init__(self, chunk: Chunk, role: str, points: int, tiles: dict | None = None):
         self.chunk, self.role, self.points = chunk, role, points
         self.tile_cache = tiles  # placed tiles shared with the chunk's other evaluations
+        self._rows: list | None = None  # (see _model_rows)
         self.members = chunk.members(points)
         self.lower = np.tile(chunk.lower, (points, 1))
         self.upper = np.tile(chunk.upper, (points, 1))
-        self.tiled = []
-        for group in chunk.groups:
-            quadratic = group.batch(role).quadratic
-            self.tiled.append(
-                (
-                    np.tile(group.batch(role).weights, (1, points)),
-                    None if quadratic is None else np.tile(quadratic, (1, points)),
-                )
-            )
         self.total = points * chunk.size
         self.newton = role == "report"  # the polish: Newton on the interpolated model
         self.size = POLISH_TILE if self.newton else REFINE_TILE
@@ -264,7 +257,7 @@ class _Refinement:
         self.tiles: list[_Tile] = []
         self.pool: ThreadPoolExecutor | None = None
         if self.members is None and not self.in_tiles:  # single-lane problems: step on device
-            weights, quadratic = self.tiled[0]
+            weights, quadratic = self._model_rows()[0]
             self.device_weights = _put(weights)
             self.device_quadratic = None if quadratic is None else _put(quadratic)
 
@@ -296,10 +289,26 @@ class _Refinement:
             args += (tile.lower, tile.upper)
         return args, keywords
 
+    def _model_rows(self) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """Per group, the model's ``(weights, quadratic)`` repeated for the points (for a
+        whole chunk or per group; tiles gather their own, see :class:`_Tile`)."""
+        if self._rows is None:
+            self._rows = []
+            for group in self.chunk.groups:
+                batch = group.batch(self.role)
+                quadratic = batch.quadratic
+                self._rows.append(
+                    (
+                        np.tile(batch.weights, (1, self.points)),
+                        None if quadratic is None else np.tile(quadratic, (1, self.points)),
+                    )
+                )
+        return self._rows
+
     def _groups(self, flat: np.ndarray):
         """Per group: the :func:`linearise` arguments at ``flat``, the model's weights."""
         current = flat.reshape(self.points, self.chunk.size, 3)
-        for group, (weights, quadratic) in zip(self.chunk.groups, self.tiled, strict=True):
+        for group, (weights, quadratic) in zip(self.chunk.groups, self._model_rows(), strict=True):
             batch = group.batch(self.role)
             lane_theta = _put(current[:, _lane_problems(group)])
             yield (batch.arrays, lane_theta, batch.spec), weights, quadratic
@@ -453,12 +462,13 @@ def refine(
     role: str,
     theta: np.ndarray,
     iterations: int,
-    tolerance: float = 1e-10,
-    patience: int = 4,
+    tolerance: float | None = None,
+    patience: int | None = None,
     tiles: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Projected Gauss-Newton from theta ``(G, P, 3)`` on the ``role`` grid (``tolerance``,
-    ``patience``: see :func:`~sostiae_jax.gauss_newton.projected_gauss_newton`); chunks of
+    ``patience``: see :func:`~sostiae_jax.gauss_newton.projected_gauss_newton`; by default
+    :data:`REFINE_TOLERANCE` and :data:`REFINE_PATIENCE`); chunks of
     single-lane problems longer than a tile run in tiles (:data:`REFINE_TILE`, and
     :data:`POLISH_TILE` on the reporting grid; ``tiles``: a cache of placed tiles shared with
     the chunk's other evaluations, see :class:`_Tile`).
@@ -477,8 +487,8 @@ def refine(
             refinement.lower,
             refinement.upper,
             iterations,
-            patience=patience,
-            tolerance=tolerance,
+            patience=REFINE_PATIENCE if patience is None else patience,
+            tolerance=REFINE_TOLERANCE if tolerance is None else tolerance,
             solve=real,
         )
     return flat.reshape(theta.shape), f.reshape(points, chunk.size), evaluations
@@ -550,9 +560,7 @@ def _refine_best(chunk: Chunk, options: TuneOptions, points: np.ndarray, count: 
     loss = search_values(chunk, options, points)
     best = np.argsort(loss, axis=0, kind="stable")[:count]
     theta = points[best, np.arange(chunk.size)[None, :]]
-    refined, _, evaluations = refine(
-        chunk, "search", theta, options.iterations, REFINE_TOLERANCE, REFINE_PATIENCE
-    )
+    refined, _, evaluations = refine(chunk, "search", theta, options.iterations)
     return refined, report_values(chunk, options, refined, tiles), evaluations
 
 
@@ -597,9 +605,7 @@ def search_chunk(chunk: Chunk, options: TuneOptions) -> SearchOutcome:
     best = np.argsort(screen_loss[1:], axis=0, kind="stable")[: refine_count - 1] + 1
     pick = np.concatenate([np.zeros((1, chunk.size), dtype=int), best], axis=0)  # (R, P)
     theta = screened[pick, np.arange(chunk.size)[None, :]]
-    refined, _, evaluations = refine(
-        chunk, "search", theta, options.iterations, REFINE_TOLERANCE, REFINE_PATIENCE
-    )
+    refined, _, evaluations = refine(chunk, "search", theta, options.iterations)
     tiles: dict = {}  # the reporting grid's placed tiles, shared by the ranking and polish
     decided = report_values(chunk, options, refined, tiles)  # (R, P) on the grid that decides
     # value: the chosen point's objective on the reporting grid
